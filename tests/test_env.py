@@ -1,0 +1,373 @@
+"""The G1 navigation environment: model, geometry, rewards/costs, physics, resets."""
+
+import os
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from conftest import nominal_params
+from shc.envs import geometry, nav, robot, rewards
+from shc.envs import obstacles as obs_lib
+
+
+# ----------------------------------------------------------------------------- model
+def test_model_loads_with_and_without_meshes():
+    lean, info = robot.compile_scene(strip_meshes=True)
+    full, _ = robot.compile_scene(strip_meshes=False, contacts="menagerie")
+    assert lean.nmesh == 0 and full.nmesh > 0
+    assert lean.nu == full.nu == 29 and lean.nq == full.nq == 36
+    assert lean.npair == 6 and full.npair == 49
+    # Stripping meshes leaves the dynamics alone (mesh geoms have density 0).
+    np.testing.assert_allclose(lean.body_mass, full.body_mass)
+    # Obstacle slots: mocap, no contacts, parked.
+    for g in info.obstacle_geom_ids:
+        assert lean.geom_contype[g] == 0 and lean.geom_conaffinity[g] == 0
+    assert np.all(lean.body_mocapid[info.obstacle_body_ids] >= 0)
+    np.testing.assert_allclose(lean.body_pos[info.obstacle_body_ids], [robot.PARK_POS] * 16)
+
+
+def test_missing_model_names_the_variable(tmp_path, monkeypatch):
+    monkeypatch.setenv("MENAGERIE_ROOT", str(tmp_path))
+    with pytest.raises(robot.ModelNotFoundError, match="MENAGERIE_ROOT"):
+        robot.compile_scene()
+
+
+def test_lidar_site_is_mounted_upside_down():
+    m, info = robot.compile_scene()
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
+    mujoco.mj_forward(m, d)
+    torso = d.xmat[info.torso_body_id].reshape(3, 3)
+    site = d.site_xmat[info.lidar_site_id].reshape(3, 3)
+    rel = torso.T @ site  # site frame in the torso frame
+    # URDF rpy = Rz(yaw) Ry(pitch) Rx(roll): roll pi turns the sensor z axis down, the
+    # 0.0511 rad pitch then tilts it about the torso y axis.
+    np.testing.assert_allclose(rel[:, 2], [-np.sin(0.0511), 0.0, -np.cos(0.0511)], atol=1e-6)
+    np.testing.assert_allclose(rel[:, 1], [0.0, -1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(m.site_pos[info.lidar_site_id], robot.LIDAR_MOUNT_POS)
+
+
+def test_unknown_config_values_fail_clearly():
+    cfg = nav.default_config()
+    cfg.costs = ("cbf", "nope")
+    with pytest.raises(ValueError, match="nope"):
+        nav.NavEnv(cfg)
+    cfg = nav.default_config()
+    cfg.slots = ("box", "pyramid")
+    with pytest.raises(ValueError, match="pyramid"):
+        nav.NavEnv(cfg)
+
+
+# -------------------------------------------------------------------------- geometry
+def _layout(kind, pos, size, yaw=0.0, vel=(0.0, 0.0, 0.0), human=False):
+    o = obs_lib.empty((kind,))
+    return o.replace(pos=jnp.array([pos], jnp.float32), size=jnp.array([size], jnp.float32),
+                     yaw=jnp.array([yaw], jnp.float32), vel=jnp.array([vel], jnp.float32),
+                     active=jnp.array([True]), human=jnp.array([human]))
+
+
+_MJ = {obs_lib.BOX: mujoco.mjtGeom.mjGEOM_BOX, obs_lib.CAPSULE: mujoco.mjtGeom.mjGEOM_CAPSULE,
+       obs_lib.CYLINDER: mujoco.mjtGeom.mjGEOM_CYLINDER,
+       obs_lib.SPHERE: mujoco.mjtGeom.mjGEOM_SPHERE}
+
+
+def test_d_obs_matches_mujoco_geom_distance():
+    """D_obs from the robot axis equals MuJoCo's mj_geomDistance to a thin capsule axis."""
+    rng = np.random.default_rng(0)
+    z0, z1, r_axis = 0.0, 1.3, 1e-4
+    fn = jax.jit(lambda p, o: geometry.segment_distance(p, jnp.asarray(z0), jnp.asarray(z1), o))
+    for trial in range(40):
+        kind = int(rng.integers(4))
+        size = {obs_lib.BOX: rng.uniform(0.05, 0.6, 3),
+                obs_lib.CAPSULE: [rng.uniform(0.1, 0.4), rng.uniform(0.1, 0.8), 0.0],
+                obs_lib.CYLINDER: [rng.uniform(0.1, 0.4), rng.uniform(0.1, 0.8), 0.0],
+                obs_lib.SPHERE: [rng.uniform(0.1, 0.4), 0.0, 0.0]}[kind]
+        pos = [rng.uniform(-2, 2), rng.uniform(-2, 2), rng.uniform(-0.5, 2.5)]
+        yaw = rng.uniform(-np.pi, np.pi)
+        p_xy = rng.uniform(-1, 1, 2)
+        spec = mujoco.MjSpec()
+        spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+                                size=[r_axis, (z1 - z0) / 2, 0],
+                                pos=[p_xy[0], p_xy[1], (z0 + z1) / 2])
+        q = obs_lib.yaw_quat(jnp.asarray(yaw))
+        spec.worldbody.add_geom(type=_MJ[kind], size=list(size), pos=pos, quat=list(np.asarray(q)))
+        m = spec.compile()
+        d = mujoco.MjData(m)
+        mujoco.mj_forward(m, d)
+        ref = mujoco.mj_geomDistance(m, d, 0, 1, 50.0, np.zeros(6)) + r_axis
+        dist, normal, closest = fn(jnp.asarray(p_xy, jnp.float32), _layout(kind, pos, size, yaw))
+        if ref > 1e-3:  # outside: exact distance, normal and closest point
+            assert abs(float(dist[0]) - ref) < 2e-4, (trial, kind, float(dist[0]), ref)
+            np.testing.assert_allclose(np.linalg.norm(normal[0]), 1.0, atol=1e-5)
+            # The closest point lies on the obstacle surface: its distance is ~0.
+            pt = np.asarray(closest[0])
+            spec2 = mujoco.MjSpec()
+            spec2.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[1e-4, 0, 0], pos=pt)
+            spec2.worldbody.add_geom(type=_MJ[kind], size=list(size), pos=pos,
+                                     quat=list(np.asarray(q)))
+            m2 = spec2.compile()
+            d2 = mujoco.MjData(m2)
+            mujoco.mj_forward(m2, d2)
+            assert abs(mujoco.mj_geomDistance(m2, d2, 0, 1, 50.0, np.zeros(6))) < 1e-3
+        else:
+            assert float(dist[0]) < 1e-3
+
+
+def test_suspended_platform_counts_at_horizontal_distance():
+    # A platform hanging at chest height 1 m ahead: D_obs is the horizontal gap.
+    o = _layout(obs_lib.BOX, (1.5, 0.0, 1.0), (0.5, 1.0, 0.05))
+    d, n, _ = geometry.segment_distance(jnp.zeros(2), jnp.asarray(0.0), jnp.asarray(1.3), o)
+    np.testing.assert_allclose(d[0], 1.0, atol=1e-6)
+    np.testing.assert_allclose(n[0], [-1.0, 0.0, 0.0], atol=1e-6)
+    # Above the head it is further, in 3D.
+    o = _layout(obs_lib.BOX, (1.5, 0.0, 1.8), (0.5, 1.0, 0.05))
+    d, _, _ = geometry.segment_distance(jnp.zeros(2), jnp.asarray(0.0), jnp.asarray(1.3), o)
+    np.testing.assert_allclose(d[0], np.hypot(1.0, 0.45), atol=1e-6)
+
+
+def test_sector_observation():
+    o = obs_lib.empty((obs_lib.CYLINDER, obs_lib.CYLINDER)).replace(
+        pos=jnp.array([[2.0, 0.0, 0.5], [0.0, -3.0, 0.5]]),
+        size=jnp.array([[0.5, 0.5, 0.0], [0.5, 0.5, 0.0]]),
+        vel=jnp.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 0.0]]),
+        active=jnp.array([True, True]))
+    dist, _, closest = geometry.segment_distance(jnp.zeros(2), jnp.asarray(0.0),
+                                                 jnp.asarray(1.3), o)
+    s = geometry.sector_observation(jnp.zeros(2), jnp.asarray(0.0), jnp.zeros(2), dist,
+                                    closest, o)
+    np.testing.assert_allclose(s[0], [1.5, -1.0, 0.0], atol=1e-5)  # ahead, approaching
+    np.testing.assert_allclose(s[6], [2.5, 0.0, 0.0], atol=1e-5)  # to the right (-y)
+    assert np.all(np.asarray(s[[1, 2, 3, 4, 5, 7], 0]) == 5.0)
+    # Rotating the robot by +90 degrees moves the obstacle ahead to the right sector.
+    s = geometry.sector_observation(jnp.zeros(2), jnp.asarray(np.pi / 2), jnp.zeros(2), dist,
+                                    closest, o)
+    np.testing.assert_allclose(s[6, 0], 1.5, atol=1e-5)
+    np.testing.assert_allclose(s[4, 0], 2.5, atol=1e-5)
+
+
+def test_segment_segment_distance_against_mujoco():
+    rng = np.random.default_rng(1)
+    f = jax.jit(geometry.segment_segment_distance)
+    for _ in range(30):
+        p = rng.uniform(-0.5, 0.5, (4, 3))
+        spec = mujoco.MjSpec()
+        for a, b in ((p[0], p[1]), (p[2], p[3])):
+            spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.01, 0, 0],
+                                    fromto=list(a) + list(b))
+        m = spec.compile()
+        d = mujoco.MjData(m)
+        mujoco.mj_forward(m, d)
+        ref = mujoco.mj_geomDistance(m, d, 0, 1, 10.0, np.zeros(6)) + 0.02
+        got = float(f(*map(jnp.asarray, p.astype(np.float32))))
+        if ref > 1e-3:
+            assert abs(got - ref) < 1e-4, (got, ref)
+
+
+# ------------------------------------------------------------------ rewards and costs
+def _quantities(**kw):
+    z3, z29 = jnp.zeros(3), jnp.zeros(29)
+    base = dict(base_lin_vel=z3, base_ang_vel=z3, base_vel_world=z3, base_acc_world=z3,
+                gravity=jnp.array([0.0, 0.0, -1.0]), base_height=jnp.asarray(0.75),
+                command=z3, qpos=z29, qvel=z29, qacc=z29, default_qpos=z29,
+                joint_lower=-jnp.ones(29), joint_upper=jnp.ones(29), torques=z29,
+                action=z29, last_action=z29, last_last_action=z29,
+                link_force_xy=jnp.zeros((27, 2)), foot_contact=jnp.ones(2, bool),
+                foot_first_contact=jnp.zeros(2, bool), feet_air_time=jnp.zeros(2),
+                foot_vel_xy=jnp.zeros((2, 2)), d_obs=jnp.asarray(geometry.FAR),
+                eta=jnp.array([1.0, 0.0, 0.0]), rel_vel=z3, d_human=jnp.asarray(geometry.FAR),
+                self_collision=jnp.asarray(False), terminated=jnp.asarray(False))
+    base.update({k: jnp.asarray(v, jnp.float32) if not isinstance(v, jax.Array) else v
+                 for k, v in kw.items()})
+    return rewards.StepQuantities(**base)
+
+
+SETTINGS = rewards.RewardSettings()
+
+
+def test_walking_at_a_wall_is_penalized_before_the_distance_is_violated():
+    """A robot walking straight at a wall 1.1 m away at 1 m/s."""
+    wall = _layout(obs_lib.BOX, (1.1 + 0.2, 0.0, 0.5), (0.2, 2.0, 0.5))
+    d, n, _ = geometry.segment_distance(jnp.zeros(2), jnp.asarray(0.0), jnp.asarray(1.3), wall)
+    v = jnp.array([1.0, 0.0, 0.0])
+    q = _quantities(d_obs=d[0], eta=n[0], base_vel_world=v, rel_vel=v,
+                    base_acc_world=jnp.array([0.5, 0.0, 0.0]))
+    assert float(rewards.approach_velocity(q, SETTINGS)) == pytest.approx(1.0, abs=1e-6)
+    assert float(rewards.approach_acceleration(q, SETTINGS)) == pytest.approx(0.5, abs=1e-6)
+    assert float(rewards.tangential_avoidance(q, SETTINGS)) == pytest.approx(0.0, abs=1e-6)
+    # G_D = gamma (D - D_min) / dt + eta.u = 0.05 * 0.3 / 0.02 - 1 = -0.25 -> cost 0.25.
+    assert float(rewards.cost_cbf(q, SETTINGS)) == pytest.approx(0.25, abs=1e-5)
+    assert float(rewards.cost_distance(q, SETTINGS)) == 0.0
+    # Walking tangentially along the wall: no approach penalty, no CBF cost.
+    v = jnp.array([0.0, 1.0, 0.0])
+    q = _quantities(d_obs=d[0], eta=n[0], base_vel_world=v, rel_vel=v)
+    assert float(rewards.approach_velocity(q, SETTINGS)) == 0.0
+    assert float(rewards.cost_cbf(q, SETTINGS)) == 0.0
+    assert float(rewards.tangential_avoidance(q, SETTINGS)) == pytest.approx(1.0)
+    # Inside the safety margin the distance cost fires.
+    q = _quantities(d_obs=0.7, eta=n[0])
+    assert float(rewards.cost_distance(q, SETTINGS)) == 1.0
+    # Standing still at 0.7 m still violates the barrier: G_D = 0.05 * -0.1 / 0.02 < 0.
+    assert float(rewards.cost_cbf(q, SETTINGS)) == pytest.approx(0.25, abs=1e-5)
+
+
+def test_moving_obstacle_uses_relative_velocity_for_the_cbf():
+    # A person walking at the standing robot at 1 m/s from 1.1 m: CBF cost, no approach
+    # penalty (the robot itself does not move).
+    q = _quantities(d_obs=1.1, eta=jnp.array([-1.0, 0.0, 0.0]),
+                    rel_vel=jnp.array([1.0, 0.0, 0.0]))
+    assert float(rewards.cost_cbf(q, SETTINGS)) == pytest.approx(0.25, abs=1e-5)
+    assert float(rewards.approach_velocity(q, SETTINGS)) == 0.0
+
+
+def test_task_and_comfort_terms_by_hand():
+    q = _quantities(base_lin_vel=jnp.array([0.5, 0.1, 0.0]), command=jnp.array([1.0, 0.0, 0.2]),
+                    base_ang_vel=jnp.array([0.0, 0.0, 0.1]), d_human=1.7, d_obs=1.7)
+    assert float(rewards.tracking_lin_vel(q, SETTINGS)) == pytest.approx(np.exp(-4 * 0.26))
+    assert float(rewards.tracking_ang_vel(q, SETTINGS)) == pytest.approx(np.exp(-4 * 0.01))
+    assert float(rewards.proxemic_comfort(q, SETTINGS)) == pytest.approx(np.exp(-2 * 0.25))
+    assert float(rewards.proxemic_comfort(_quantities(), SETTINGS)) == 0.0  # nobody there
+    a, b, c = jnp.full(29, 0.1), jnp.full(29, 0.3), jnp.full(29, 0.2)
+    q = _quantities(action=a, last_action=b, last_last_action=c)
+    assert float(rewards.action_rate(q, SETTINGS)) == pytest.approx(29 * 0.04)
+    assert float(rewards.action_smoothness(q, SETTINGS)) == pytest.approx(29 * 0.09, rel=1e-5)  # (0.2 - 0.6 + 0.1)^2
+
+
+def test_joint_limit_and_self_collision_costs():
+    q = _quantities(qpos=jnp.zeros(29).at[3].set(1.5).at[7].set(-2.0),
+                    self_collision=jnp.asarray(True))
+    assert float(rewards.cost_joint_limit(q, SETTINGS)) == 2.0
+    assert float(rewards.cost_self_collision(q, SETTINGS)) == 1.0
+
+
+def test_reward_is_weighted_sum_times_dt():
+    q = _quantities(command=jnp.array([0.0, 0.0, 0.0]))
+    scales = {"tracking_lin_vel": 2.0, "tracking_ang_vel": 0.5, "orientation": -2.0}
+    r, c, terms = rewards.compute(q, SETTINGS, scales, ("distance", "cbf"))
+    assert float(r) == pytest.approx(0.02 * (2.0 + 0.5))
+    assert c.shape == (2,) and set(terms) == set(scales)
+
+
+def test_variant_switches_select_terms():
+    cfg = nav.default_config()
+    cfg.comfort_rewards = False
+    env = nav.NavEnv.__new__(nav.NavEnv)
+    env.cfg = cfg
+    scales = env._reward_scales()
+    assert not set(rewards.COMFORT) & set(scales)
+    assert not set(rewards.SHAPING) & set(scales)
+    cfg.reward_shaping = True
+    assert set(rewards.SHAPING) <= set(env._reward_scales())
+
+
+# ------------------------------------------------------------------- the environment
+def test_reset_step_shapes_and_determinism(g1_env, g1_fns):
+    reset, step = g1_fns
+    p = g1_env.default_params()
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    s1, s2 = reset(p, keys), reset(p, keys)
+    for a, b in zip(jax.tree.leaves(s1), jax.tree.leaves(s2)):
+        np.testing.assert_array_equal(a, b)
+    spec = g1_env.observation_spec
+    assert set(s1.obs) == set(spec)
+    for k, (shape, _) in spec.items():
+        assert s1.obs[k].shape == (2,) + tuple(shape)
+    assert spec["proprio"][0] == (10, 129)
+    assert s1.cost.shape == (2, len(g1_env.cost_names))
+    act = 0.1 * jax.random.normal(jax.random.PRNGKey(1), (2, 29))
+    t1, t2 = step(p, s1, act), step(p, s2, act)
+    for a, b in zip(jax.tree.leaves(t1), jax.tree.leaves(t2)):
+        np.testing.assert_array_equal(a, b)
+    assert set(t1.metrics) == set(s1.metrics)  # Brax needs the same metric keys
+    for leaf in jax.tree.leaves(t1.obs):
+        assert np.all(np.isfinite(leaf))
+    # The newest history frame is the current one; the action slot holds the action.
+    np.testing.assert_allclose(t1.obs["proprio"][:, -1, 87:116], act, atol=1e-6)
+    np.testing.assert_array_equal(t1.obs["proprio"][:, -2], s1.obs["proprio"][:, -1])
+
+
+def test_reset_draws_a_fresh_layout_each_episode(g1_env, g1_fns):
+    reset, _ = g1_fns
+    p = g1_env.default_params()
+    a = reset(p, jax.random.split(jax.random.PRNGKey(0), 2))
+    b = reset(p, jax.random.split(jax.random.PRNGKey(1), 2))
+    assert not np.allclose(a.info.obstacles.pos, b.info.obstacles.pos)
+    assert not np.allclose(a.info.goal, b.info.goal)
+    assert not np.allclose(a.info.sys.body_mass, b.info.sys.body_mass)
+
+
+def test_mjx_rollout_agrees_with_c_mujoco(g1_env, g1_fns):
+    """Same scene, same actions: MJX (f32) and mj_step (f64) over 0.2 s (50 substeps).
+
+    Tolerance: base position 2e-3 m, base orientation and joints 1e-2 (the light
+    wrist joints with 3 solver iterations are the most sensitive: ~8e-3 seen).
+    """
+    reset, step = g1_fns
+    p = nominal_params(g1_env)
+    s = reset(p, jax.random.split(jax.random.PRNGKey(3), 2))
+    m = g1_env.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(s.data.qpos[0], np.float64)
+    d.qvel[:] = 0.0
+    d.mocap_pos[:] = np.asarray(s.data.mocap_pos[0])
+    actions = 0.2 * np.asarray(jax.random.normal(jax.random.PRNGKey(4), (10, 2, 29)))
+    for t in range(10):
+        s = step(p, s, jnp.asarray(actions[t], jnp.float32))
+        d.ctrl[:] = g1_env.info.default_qpos[7:] + g1_env.cfg.action_scale * actions[t, 0]
+        for _ in range(g1_env.n_substeps):
+            mujoco.mj_step(m, d)
+    q = np.asarray(s.data.qpos[0])
+    np.testing.assert_allclose(q[:3], d.qpos[:3], atol=2e-3)
+    np.testing.assert_allclose(q[3:], d.qpos[3:], atol=1e-2)
+    assert np.abs(q[7:] - d.qpos[7:]).mean() < 2e-3
+    # ... and the robot did move: the comparison is not of two resting states.
+    assert np.abs(d.qpos[7:] - g1_env.info.default_qpos[7:]).max() > 0.05
+
+
+def test_nan_in_one_env_is_reset_and_counted(g1_env, g1_fns):
+    reset, step = g1_fns
+    p = g1_env.default_params()
+    s = reset(p, jax.random.split(jax.random.PRNGKey(5), 2))
+    s = s.replace(data=s.data.replace(qvel=s.data.qvel.at[0, 10].set(jnp.nan)))
+    t = step(p, s, jnp.zeros((2, 29)))
+    assert float(t.done[0]) == 1.0 and float(t.metrics["nan_reset"][0]) == 1.0
+    assert float(t.done[1]) == 0.0 and float(t.metrics["nan_reset"][1]) == 0.0
+    for leaf in jax.tree.leaves((t.obs, t.reward, t.cost, t.data.qpos)):
+        assert np.all(np.isfinite(leaf))
+    assert float(t.reward[0]) == 0.0 and np.all(np.asarray(t.cost[0]) == 0.0)
+
+
+def test_walking_into_an_obstacle_terminates(g1_env, g1_fns):
+    reset, step = g1_fns
+    p = nominal_params(g1_env)
+    s = reset(p, jax.random.split(jax.random.PRNGKey(6), 2))
+    # Put a pillar through the robot of env 0 and an empty layout on env 1.
+    o = s.info.obstacles
+    pos = o.pos.at[0, 12].set(jnp.array([s.data.qpos[0, 0], s.data.qpos[0, 1], 0.8]))
+    active = jnp.zeros_like(o.active).at[0, 12].set(True)
+    s = s.replace(info=s.info.replace(obstacles=o.replace(pos=pos, active=active,
+                                                          vel=jnp.zeros_like(o.vel))))
+    t = step(p, s, jnp.zeros((2, 29)))
+    assert float(t.metrics["collision"][0]) == 1.0 and float(t.done[0]) == 1.0
+    assert float(t.truncated[0]) == 0.0
+    assert float(t.metrics["collision"][1]) == 0.0
+    assert float(t.metrics["cost/distance"][0]) == 1.0
+
+
+def test_brax_adapter_runs_with_brax_wrappers(g1_env):
+    from brax.envs.wrappers import training as brax_wrappers
+    from shc.envs.brax_env import BraxNavEnv
+
+    benv = BraxNavEnv(g1_env, nominal_params(g1_env))
+    assert benv.observation_size == 10 * 129 and benv.action_size == 29
+    wrapped = brax_wrappers.wrap(benv, episode_length=5, action_repeat=1)
+    state = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
+    step = jax.jit(wrapped.step)
+    for _ in range(6):
+        state = step(state, jnp.zeros((2, 29)))
+    assert state.obs.shape == (2, 1290)
+    assert np.all(np.isfinite(np.asarray(state.obs)))
+    with pytest.raises(ValueError, match="lidar"):
+        BraxNavEnv(g1_env, obs_keys=("lidar",))
