@@ -334,10 +334,17 @@ class NavEnv:
 
     # ------------------------------------------------------------------ reset / step
     def reset(self, params: EnvParams, key: jax.Array) -> EnvState:
-        k_layout, k_sys, k_q, k_cmd, k_mode, k_speed, k_lidar, k_rng = jax.random.split(key, 8)
-        sys = self._sample_sys(params, k_sys)
+        """A fresh episode on a random training layout (see :mod:`shc.envs.scenarios`)."""
+        k_layout, key = jax.random.split(key)
         layout = scenarios.training_layout(k_layout, self.slot_kinds, self.cfg.layout,
                                            params.difficulty)
+        return self.reset_to_layout(params, key, layout)
+
+    def reset_to_layout(self, params: EnvParams, key: jax.Array,
+                        layout: scenarios.Layout) -> EnvState:
+        """A fresh episode on a given layout (evaluation scenarios use this)."""
+        k_sys, k_q, k_cmd, k_speed, k_lidar, k_rng = jax.random.split(key, 6)
+        sys = self._sample_sys(params, k_sys)
         qpos = self._default_qpos
         qpos = qpos.at[:2].set(layout.start[:2])
         yaw = layout.start[2]
@@ -440,7 +447,7 @@ class NavEnv:
                        timeout=(timeout & ~terminated).astype(jnp.float32),
                        nan_reset=(~finite).astype(jnp.float32),
                        self_collision=q.quantities.self_collision.astype(jnp.float32))
-        obs = jax.tree.map(lambda x: jnp.where(jnp.all(jnp.isfinite(x)), x, 0.0), obs)
+        obs = jax.tree.map(_finite_or_zero, obs)
         return EnvState(data=new_data, obs=obs, reward=reward, cost=cost,
                         done=done.astype(jnp.float32), truncated=truncated.astype(jnp.float32),
                         metrics=metrics, info=new_info)
@@ -533,6 +540,12 @@ class NavEnv:
 class _Observed:
     quantities: rewards.StepQuantities
     collision: jax.Array
+
+
+def _finite_or_zero(x):
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        return x
+    return jnp.where(jnp.all(jnp.isfinite(x)), x, jnp.zeros_like(x))
 
 
 def _quat_to_mat(q):

@@ -1,0 +1,165 @@
+"""One benchmark suite: physics floor, env step (with/without LiDAR), policy, train step.
+
+    python -m bench.run --out DIR [--envs 1024,4096,8192] [--only floor,env,lidar,policy,train,brax]
+    python -m bench.run --tiny --out /tmp/bench      # CPU smoke (CI)
+
+Every number is measured after a warm-up call, device-synchronized
+(``block_until_ready``), as the median of ``--repeats`` timed calls; compile time
+is reported separately. Each timed call runs ``--steps`` control steps inside one
+``lax.scan`` so host dispatch does not count. Peak device memory is read from
+``device.memory_stats()`` where the backend reports it (GPU), else ``n/a``.
+Prints one markdown table (last) and writes ``DIR/bench.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def _peak_bytes():
+    try:
+        st = jax.devices()[0].memory_stats() or {}
+        return st.get("peak_bytes_in_use")
+    except Exception:  # noqa: BLE001 - not every backend reports memory
+        return None
+
+
+def _time(fn, args, repeats):
+    t0 = time.perf_counter()
+    out = fn(*args)
+    jax.block_until_ready(out)
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn(*args)
+        jax.block_until_ready(out)
+        times.append(time.perf_counter() - t0)
+    return compile_s, float(np.median(times)), out
+
+
+def _row(name, n_envs, steps_per_call, compile_s, call_s, extra=None):
+    r = dict(name=name, num_envs=n_envs, compile_s=round(compile_s, 2),
+             call_s=call_s, env_steps_per_s=n_envs * steps_per_call / call_s,
+             peak_mem_gib=(None if _peak_bytes() is None else round(_peak_bytes() / 2**30, 2)))
+    if extra:
+        r.update(extra)
+    print(f"  {name:34s} envs={n_envs:5d} compile={compile_s:6.1f}s "
+          f"env_steps/s={r['env_steps_per_s']:12,.0f}", flush=True)
+    return r
+
+
+def make_env(lidar_rays: int | None, tiny: bool):
+    from shc.envs import nav
+    cfg = nav.default_config()
+    if lidar_rays:
+        from shc.lidar import sensor
+        cfg.lidar = sensor.default_config()
+        cfg.lidar.enabled = True
+        cfg.lidar.n_rays = lidar_rays
+    return nav.NavEnv(cfg)
+
+
+def bench_floor(env, n, steps, repeats):
+    """mjx.step x substeps of the same scene, nothing else."""
+    from mujoco import mjx
+    p = env.default_params()
+    states = jax.jit(jax.vmap(env.reset, in_axes=(None, 0)))(
+        p, jax.random.split(jax.random.PRNGKey(0), n))
+    mx = env.mjx_model
+
+    @jax.jit
+    def run(d):
+        def ctrl_step(d, _):
+            d = jax.lax.scan(lambda d, _: (mjx.step(mx, d), None), d, None,
+                             length=env.n_substeps)[0]
+            return d, None
+        return jax.lax.scan(lambda d, _: (jax.vmap(lambda x: ctrl_step(x, None)[0])(d), None),
+                            d, None, length=steps)[0]
+
+    c, t, _ = _time(run, (states.data,), repeats)
+    return _row("physics floor (mjx.step x substeps)", n, steps, c, t)
+
+
+def bench_env(env, n, steps, repeats, name):
+    p = env.default_params()
+    states = jax.jit(jax.vmap(env.reset, in_axes=(None, 0)))(
+        p, jax.random.split(jax.random.PRNGKey(0), n))
+    vstep = jax.vmap(env.step, in_axes=(None, 0, 0))
+
+    @jax.jit
+    def run(s, key):
+        def body(s, k):
+            a = 0.1 * jax.random.normal(k, (n, env.action_size))
+            return vstep(p, s, a), None
+        return jax.lax.scan(body, s, jax.random.split(key, steps))[0]
+
+    c, t, _ = _time(run, (states, jax.random.PRNGKey(1)), repeats)
+    return _row(name, n, steps, c, t)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--envs", default="1024,4096,8192")
+    ap.add_argument("--only", default="floor,env,lidar")
+    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--lidar-rays", default="1000,4000")
+    ap.add_argument("--tiny", action="store_true", help="CPU smoke: 2 envs, 2 steps, 1 repeat")
+    a = ap.parse_args(argv)
+    if a.tiny:
+        a.envs, a.steps, a.repeats, a.lidar_rays = "2", 2, 1, "64"
+    envs = [int(x) for x in a.envs.split(",")]
+    only = set(a.only.split(","))
+    known = {"floor", "env", "lidar", "policy", "train", "brax"}
+    if only - known:
+        raise SystemExit(f"unknown --only item(s) {sorted(only - known)}; known: {sorted(known)}")
+    os.makedirs(a.out, exist_ok=True)
+    rows = []
+    base = make_env(None, a.tiny)
+    lidar_envs = {}
+    for n in envs:
+        print(f"== {n} envs", flush=True)
+        if "floor" in only:
+            rows.append(bench_floor(base, n, a.steps, a.repeats))
+        if "env" in only:
+            rows.append(bench_env(base, n, a.steps, a.repeats, "env step, no LiDAR"))
+        if "lidar" in only:
+            for r in [int(x) for x in a.lidar_rays.split(",")]:
+                if r not in lidar_envs:
+                    lidar_envs[r] = make_env(r, a.tiny)
+                rows.append(bench_env(lidar_envs[r], n, a.steps, a.repeats,
+                                      f"env step, LiDAR {r} rays"))
+    meta = dict(date=time.strftime("%Y-%m-%d"), device=str(jax.devices()[0].device_kind),
+                backend=jax.default_backend(), jax=jax.__version__,
+                python=platform.python_version(), steps_per_call=a.steps, repeats=a.repeats)
+    try:
+        import mujoco
+        meta["mujoco"] = mujoco.__version__
+        meta["commit"] = subprocess.run(["git", "rev-parse", "--short", "HEAD"],
+                                        capture_output=True, text=True).stdout.strip()
+    except Exception:  # noqa: BLE001
+        pass
+    with open(os.path.join(a.out, "bench.json"), "w") as f:
+        json.dump(dict(meta=meta, rows=rows), f, indent=1)
+    print(f"\n{meta}")
+    print("| measurement | envs | compile s | env steps/s | peak GiB |")
+    print("|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['name']} | {r['num_envs']} | {r['compile_s']} | "
+              f"{r['env_steps_per_s']:,.0f} | {r['peak_mem_gib']} |")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,88 @@
+"""The environment's LiDAR observation: the Mid-360 on the G1 torso mount.
+
+Each control step casts the next ``n_rays`` rays of the scan pattern's rolling
+window from the ``lidar`` site against the active obstacles and the ground plane
+(:mod:`shc.lidar`). The robot's own body is self-filtered by construction (it is
+not in the cast set); with ``self_occlusion=True`` its collision geoms (except
+the torso/head that carry the sensor) block rays without returning points.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from shc.envs import obstacles as obs_lib
+from shc.lidar import geoms as geoms_lib
+from shc.lidar import pattern as pattern_lib
+from shc.lidar import sensor
+
+_MJ_CODE = {obs_lib.BOX: int(mujoco.mjtGeom.mjGEOM_BOX),
+            obs_lib.CAPSULE: int(mujoco.mjtGeom.mjGEOM_CAPSULE),
+            obs_lib.CYLINDER: int(mujoco.mjtGeom.mjGEOM_CYLINDER),
+            obs_lib.SPHERE: int(mujoco.mjtGeom.mjGEOM_SPHERE)}
+
+
+def obstacle_geoms(o: obs_lib.Obstacles, slot_kinds) -> geoms_lib.Geoms:
+    """Ground plane + obstacle slots as ray-cast geoms (inactive slots invalid).
+
+    ``slot_kinds`` are the scene's static slot kinds (``o.kind`` may be traced).
+    """
+    types = jnp.asarray([int(mujoco.mjtGeom.mjGEOM_PLANE)] + [_MJ_CODE[int(k)] for k in slot_kinds],
+                        jnp.int32)
+    pos = jnp.concatenate([jnp.zeros((1, 3)), o.pos], 0)
+    mat = jnp.concatenate([jnp.eye(3)[None], obs_lib.yaw_mat(o.yaw)], 0)
+    size = jnp.concatenate([jnp.array([[0.0, 0.0, 1.0]]), o.size], 0)
+    valid = jnp.concatenate([jnp.ones((1,), bool), o.active], 0)
+    return geoms_lib.Geoms(type=types, pos=pos, mat=mat, size=size, valid=valid)
+
+
+class LidarObs:
+    def __init__(self, cfg, env):
+        unknown = set(cfg.keys()) - set(sensor.default_config().keys()) - {"enabled",
+                                                                           "self_occlusion"}
+        if unknown:
+            raise ValueError(f"unknown env.lidar key(s) {sorted(unknown)}")
+        self.cfg = cfg
+        self.n = int(cfg.n_rays)
+        self.pattern = sensor.pattern_from_config(cfg)
+        self.site = env.info.lidar_site_id
+        kinds = env.slot_kinds
+        self.static_types = tuple([int(mujoco.mjtGeom.mjGEOM_PLANE)] + [_MJ_CODE[k] for k in kinds])
+        self.spec = {"lidar": ((self.n, 3), jnp.float32), "lidar_mask": ((self.n,), jnp.bool_)}
+        m = env.mj_model
+        self.occluder_ids = None
+        if cfg.get("self_occlusion", False):
+            torso = env.info.torso_body_id
+            ids = [g for g in env.info.robot_geom_ids if m.geom_bodyid[g] != torso]
+            self.occluder_ids = np.array(ids, np.int32)
+            self.occluder_types = jnp.asarray(m.geom_type[self.occluder_ids], jnp.int32)
+            self.occluder_size = jnp.asarray(m.geom_size[self.occluder_ids], jnp.float32)
+            self.static_types = self.static_types + tuple(int(t) for t in m.geom_type[ids])
+        self._kinds = np.asarray(kinds)
+
+    def default_params(self) -> sensor.SensorParams:
+        return sensor.params_from_config(self.cfg)
+
+    def sample_mount(self, params: sensor.SensorParams, key):
+        return sensor.sample_mount_perturbation(params, key)
+
+    def observe(self, params: sensor.SensorParams, key, data, info):
+        g = obstacle_geoms(info.obstacles, self._kinds)
+        occ = None
+        if self.occluder_ids is not None:
+            ids = self.occluder_ids
+            occ = geoms_lib.Geoms(type=self.occluder_types, pos=data.geom_xpos[ids],
+                                  mat=data.geom_xmat[ids].reshape(-1, 3, 3),
+                                  size=self.occluder_size,
+                                  valid=jnp.ones((len(ids),), bool))
+        dirs = pattern_lib.directions(self.pattern, info.lidar_index, self.n)
+        pos = data.site_xpos[self.site]
+        mat = data.site_xmat[self.site].reshape(3, 3)
+        pts, mask = sensor.scan(params, jax.random.fold_in(key, 7), g, pos, mat, dirs,
+                                occluders=occ, mount=info.lidar_mount,
+                                static_types=self.static_types)
+        nxt = pattern_lib.advance(self.pattern, info.lidar_index, self.n)
+        return {"lidar": pts, "lidar_mask": mask}, info.replace(lidar_index=nxt)
