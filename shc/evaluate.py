@@ -1,0 +1,620 @@
+"""Evaluation sweep: policies x scenarios -> success rates, safety/comfort times, plots.
+
+    python -m shc.evaluate --checkpoint runs/p3o_cbf [--checkpoint PPO=runs/ppo ...] \
+        [--policy scripted] [--scenarios all|suspended,narrow,...] [--trials 30] \
+        [--ablation-runs 10] [--seed 0] [--out eval/] [--max-steps N]
+
+* Scenarios come from :mod:`shc.envs.scenarios`; trial ``i`` of a scenario uses
+  :func:`~shc.envs.scenarios.trial_keys` ``(name, seed)``, so every policy sees the
+  same layouts (and the same reset keys). ``suspended``, ``narrow``, ``cluttered``
+  and ``dynamic`` get ``--trials`` trials (the paper: 30), ``ablation`` gets
+  ``--ablation-runs`` (the paper: 10).
+* A policy is either a checkpoint (``--checkpoint [NAME=]DIR``: loaded with
+  ``shc.agents.load_policy``; the env is the checkpoint's saved ``env`` config from
+  ``config.json`` with randomization, pushes and noise at nominal) rolled out in the
+  MJX env, or a scripted reference (``--policy scripted``: both planners of
+  :mod:`shc.scripted`; or ``--policy potential_field`` / ``--policy blind``) rolled
+  out kinematically on the same layouts.
+* Commands come from the goal rule (:func:`shc.envs.commands.goal_command`) at a
+  fixed goal speed (``--goal-speed``, 0.8 m/s).
+* Per policy, all trials of all selected scenarios run as ONE ``jax.jit``-ed
+  computation: ``vmap`` over trials of a ``lax.scan`` over steps (4 x 30 + 10 = 130
+  MJX envs with the defaults: a GPU job; on a CPU keep ``--trials`` to a few). A trial's episode
+  ends at a collision, a fall, a physics divergence, the goal or its scenario's time
+  limit (``--max-steps`` overrides every scenario's limit; by default each uses its
+  own, :data:`shc.envs.scenarios.TIME_LIMIT_S` at the env's control rate), and stays
+  ended: its state, carry and metrics are frozen from then on.
+* Metrics per trial: :mod:`shc.metrics` (success, collision, fall, time-out, time in
+  unsafe / uncomfortable space, minimum D_obs, time to goal, path length, mean
+  speed, approach speed, acceleration / jerk RMS).
+* Outputs in ``--out``: ``results.md`` (also printed: success % per scenario per
+  policy as the paper's Table II; unsafe / uncomfortable seconds on the ablation
+  course as Table I; a details table), ``results.json`` (settings, layouts and every
+  trial's numbers) and ``trajectories_<scenario>.png`` (top-down paths of all
+  policies on the same layouts, obstacles drawn as footprints: the paper's Fig. 3).
+
+The sweep core (:func:`make_mjx_sweep`, :func:`make_kinematic_sweep`,
+:func:`evaluate`) takes any ``(policy_fn, params, init_carry)`` triple with
+``policy_fn(params, carry, obs) -> (action, carry)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from typing import Any, Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from shc import metrics as metrics_lib
+from shc import scripted
+from shc.envs import obstacles as obs_lib
+from shc.envs import scenarios as scen
+
+DEFAULT_GOAL_SPEED = 0.8
+RESET_SALT = 0x5EED
+
+
+# ------------------------------------------------------------------------- env config
+def _tuplify(x):
+    if isinstance(x, list):
+        return tuple(_tuplify(v) for v in x)
+    if isinstance(x, dict):
+        return {k: _tuplify(v) for k, v in x.items()}
+    return x
+
+
+def _deep_update(base: dict, new: dict) -> dict:
+    out = dict(base)
+    for k, v in new.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _deep_update(out[k], v)
+        else:
+            out[k] = _tuplify(v)
+    return out
+
+
+def default_env_config() -> ml_collections.ConfigDict:
+    from shc.envs import nav
+
+    return nav.default_config()
+
+
+def env_config_from_dict(env: dict | None) -> ml_collections.ConfigDict:
+    """The env config: ``nav.default_config()`` updated with a saved ``env`` section."""
+    base = default_env_config().to_dict()
+    return ml_collections.ConfigDict(_deep_update(base, env or {}))
+
+
+def find_config_json(checkpoint_dir: str) -> dict | None:
+    """The full training config saved with a checkpoint: ``config.json`` in the dir or
+    up to two parents (a workdir's ``checkpoints/`` or ``policy/``), else the config
+    inside a policy export's ``policy.json``; None if there is none."""
+    d = os.path.abspath(checkpoint_dir)
+    for cand in (d, os.path.dirname(d), os.path.dirname(os.path.dirname(d))):
+        p = os.path.join(cand, "config.json")
+        if os.path.isfile(p):
+            with open(p) as f:
+                return json.load(f)
+    p = os.path.join(d, "policy.json")
+    if os.path.isfile(p):
+        with open(p) as f:
+            meta = json.load(f)
+        if isinstance(meta.get("config"), dict):
+            return meta["config"]
+    return None
+
+
+def load_env_config(checkpoint_dir: str) -> ml_collections.ConfigDict:
+    cfg = find_config_json(checkpoint_dir)
+    if cfg is None:
+        print(f"warning: no config.json for {checkpoint_dir}; using the default env config",
+              file=sys.stderr)
+        return default_env_config()
+    return env_config_from_dict(cfg.get("env"))
+
+
+def eval_env_config(env_cfg: ml_collections.ConfigDict, num_steps: int):
+    """A copy whose env time-out never cuts an evaluation episode (the sweep applies each
+    scenario's own limit)."""
+    cfg = ml_collections.ConfigDict(env_cfg.to_dict())
+    cfg.episode_length = max(int(cfg.episode_length), int(num_steps) + 1)
+    return cfg
+
+
+def eval_params(env, goal_speed: float = DEFAULT_GOAL_SPEED):
+    """Env params at nominal (no randomization, pushes or noise), fixed goal speed."""
+    p = env.default_params()
+    one = jnp.array([1.0, 1.0])
+    p = p.replace(friction=one, mass_scale=one, torso_mass_add=jnp.zeros(2),
+                  armature_scale=one, frictionloss_scale=one, kp_scale=one, kd_scale=one,
+                  init_qpos_noise=jnp.array(0.0), push_vel=jnp.array(0.0),
+                  noise_level=jnp.array(0.0),
+                  goal_speed=jnp.array([goal_speed, goal_speed], jnp.float32))
+    if p.lidar is not None and hasattr(p.lidar, "noise_free"):
+        p = p.replace(lidar=p.lidar.noise_free())
+    return p
+
+
+def slot_kinds_of(env_cfg) -> tuple:
+    from shc.envs.nav import KIND_BY_NAME
+
+    return tuple(KIND_BY_NAME[s] for s in env_cfg.slots)
+
+
+# ------------------------------------------------------------------------ rollouts
+def _tree_where(c, new, old):
+    return jax.tree.map(lambda a, b: jnp.where(c, a, b), new, old)
+
+
+def mjx_rollout(env, env_params, policy_fn, policy_params, init_carry, layout, key, limit,
+                num_steps: int) -> metrics_lib.Trajectory:
+    """One MJX trial from ``env.reset_to_layout``: ``lax.scan`` of policy + env step.
+    Steps at or after ``limit`` or after the episode ended are not alive; the env
+    state and the policy carry are frozen then."""
+    state = env.reset_to_layout(env_params, key, layout)
+
+    def body(c, t):
+        st, carry, done = c
+        alive = ~done & (t < limit)
+        action, n_carry = policy_fn(policy_params, carry, st.obs)
+        ns = env.step(env_params, st, action)
+        st = _tree_where(alive, ns, st)
+        carry = _tree_where(alive, n_carry, carry)
+        done = done | (alive & (ns.done > 0))
+        m = ns.metrics
+        rec = dict(d_obs=st.metrics["d_obs"], xy=st.data.qpos[:2], vel=st.data.qvel[:3],
+                   alive=alive, reached=alive & (m["success"] > 0),
+                   collision=alive & (m["collision"] > 0), fall=alive & (m["fall"] > 0),
+                   diverged=alive & (m["nan_reset"] > 0))
+        return (st, carry, done), rec
+
+    _, rec = jax.lax.scan(body, (state, init_carry, jnp.zeros((), bool)), jnp.arange(num_steps))
+    return metrics_lib.Trajectory(start_xy=layout.start[:2], **rec)
+
+
+def make_mjx_sweep(env, policy_fn: Callable, num_steps: int) -> Callable:
+    """``sweep(env_params, policy_params, init_carry, layouts, keys, limits) ->
+    (Trajectory [N, T], metrics {name: [N]})``, jitted; layouts/keys/limits carry the
+    trial axis N."""
+
+    def one(env_params, policy_params, init_carry, layout, key, limit):
+        traj = mjx_rollout(env, env_params, policy_fn, policy_params, init_carry, layout, key,
+                           limit, num_steps)
+        return traj, metrics_lib.trajectory_metrics(traj, env.cfg.ctrl_dt)
+
+    return jax.jit(jax.vmap(one, in_axes=(None, None, None, 0, 0, 0)))
+
+
+def make_kinematic_sweep(planner: str, planner_cfg, num_steps: int, *, dt: float,
+                         axis_z=(0.0, 1.3), goal_radius: float = 0.5) -> Callable:
+    """``sweep(layouts, limits, speed) -> (Trajectory [N, T], metrics {name: [N]})``,
+    jitted, for a scripted planner (:mod:`shc.scripted`)."""
+    if planner not in scripted.PLANNERS:
+        raise ValueError(f"unknown scripted planner {planner!r}; known: "
+                         f"{', '.join(scripted.PLANNERS)}")
+    axis_z = tuple(float(z) for z in axis_z)
+
+    def one(layout, limit, speed):
+        traj = scripted.kinematic_rollout(planner, planner_cfg, layout, limit, num_steps, dt=dt,
+                                          speed=speed, axis_z=axis_z, goal_radius=goal_radius)
+        return traj, metrics_lib.trajectory_metrics(traj, dt)
+
+    return jax.jit(jax.vmap(one, in_axes=(0, 0, None)))
+
+
+# ------------------------------------------------------------------------- policies
+@dataclasses.dataclass
+class Policy:
+    """A policy to evaluate: ``kind`` "mjx" (``policy_fn/params/init_carry`` in the MJX
+    env built from ``env_cfg``) or "scripted" (``planner`` rolled out kinematically)."""
+
+    name: str
+    kind: str
+    policy_fn: Callable | None = None
+    params: Any = None
+    init_carry: Any = None
+    env_cfg: ml_collections.ConfigDict | None = None
+    planner: str | None = None
+    planner_cfg: ml_collections.ConfigDict | None = None
+    source: str = ""
+
+
+def scripted_policies(which: str = "scripted") -> list[Policy]:
+    names = scripted.PLANNERS if which == "scripted" else (which,)
+    return [Policy(name=f"scripted-{n}", kind="scripted", planner=n,
+                   planner_cfg=scripted.default_config(), source="shc.scripted") for n in names]
+
+
+def checkpoint_policy(spec: str) -> Policy:
+    """``[NAME=]DIR`` -> a Policy via ``shc.agents.load_policy`` (imported lazily)."""
+    name, _, path = spec.rpartition("=")
+    if not name:
+        name = os.path.basename(os.path.normpath(path)) or path
+    try:
+        from shc.agents import load_policy
+    except ImportError as e:
+        raise RuntimeError(f"--checkpoint needs shc.agents.load_policy, which is not "
+                           f"importable ({e}); --policy scripted works without it") from e
+    policy_fn, params, init_carry = load_policy(path)
+    return Policy(name=name, kind="mjx", policy_fn=policy_fn, params=params,
+                  init_carry=init_carry, env_cfg=load_env_config(path), source=path)
+
+
+# ---------------------------------------------------------------------------- batch
+@dataclasses.dataclass
+class Batch:
+    """All trials of the selected scenarios, concatenated along the trial axis."""
+
+    scenarios: tuple
+    slices: dict  # scenario -> slice into the trial axis
+    layouts: scen.Layout  # [N]
+    keys: jax.Array  # [N] reset keys
+    limits: np.ndarray  # i32 [N] step limits
+    num_steps: int  # scan length (max limit)
+    limit_steps: dict  # scenario -> step limit
+
+
+def make_batch(scenarios: Sequence[str], trials: int, ablation_runs: int, seed: int,
+               slot_kinds, ctrl_dt: float, max_steps: int | None = None) -> Batch:
+    layouts, keys, limits, slices, limit_steps = [], [], [], {}, {}
+    n = 0
+    for name in scenarios:
+        m = ablation_runs if name == "ablation" else trials
+        k = scen.trial_keys(name, seed, m)
+        layouts.append(scen.make_layouts(name, k, slot_kinds))
+        keys.append(jax.vmap(lambda kk: jax.random.fold_in(kk, RESET_SALT))(k))
+        lim = int(max_steps) if max_steps else scen.time_limit_steps(name, ctrl_dt)
+        limit_steps[name] = lim
+        limits.append(np.full(m, lim, np.int32))
+        slices[name] = slice(n, n + m)
+        n += m
+    cat = lambda *xs: jnp.concatenate(xs, 0)  # noqa: E731
+    return Batch(scenarios=tuple(scenarios), slices=slices,
+                 layouts=jax.tree.map(cat, *layouts), keys=jnp.concatenate(keys, 0),
+                 limits=np.concatenate(limits), num_steps=int(max(limit_steps.values())),
+                 limit_steps=limit_steps)
+
+
+def run_policy(policy: Policy, batch: Batch, *, goal_speed: float, env_cfg,
+               log=print) -> tuple[metrics_lib.Trajectory, dict]:
+    """Rolls out every trial of ``batch`` for one policy (one jitted call)."""
+    t0 = time.time()
+    if policy.kind == "scripted":
+        sweep = make_kinematic_sweep(policy.planner, policy.planner_cfg, batch.num_steps,
+                                     dt=float(env_cfg.ctrl_dt), axis_z=tuple(env_cfg.axis_z),
+                                     goal_radius=float(env_cfg.goal_radius))
+        traj, m = sweep(batch.layouts, jnp.asarray(batch.limits), jnp.float32(goal_speed))
+    elif policy.kind == "mjx":
+        from shc.envs import nav
+
+        env = nav.NavEnv(eval_env_config(policy.env_cfg, batch.num_steps))
+        if slot_kinds_of(policy.env_cfg) != slot_kinds_of(env_cfg):
+            raise ValueError(f"policy {policy.name}: its env has obstacle slots "
+                             f"{tuple(policy.env_cfg.slots)}, the sweep's layouts were built "
+                             f"for {tuple(env_cfg.slots)}")
+        sweep = make_mjx_sweep(env, policy.policy_fn, batch.num_steps)
+        traj, m = sweep(eval_params(env, goal_speed), policy.params, policy.init_carry,
+                        batch.layouts, batch.keys, jnp.asarray(batch.limits))
+    else:
+        raise ValueError(f"unknown policy kind {policy.kind!r}")
+    traj, m = jax.device_get((traj, m))
+    log(f"[eval] {policy.name}: {len(batch.limits)} trials x {batch.num_steps} steps "
+        f"in {time.time() - t0:.1f} s")
+    return traj, m
+
+
+# -------------------------------------------------------------------------- results
+def _num(x):
+    x = x.item() if hasattr(x, "item") else x
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    x = float(x)
+    return None if not math.isfinite(x) else x
+
+
+def summarize(m: dict) -> dict:
+    """Rates of the outcome flags and mean / std / median of the other metrics."""
+    out = {"trials": int(len(next(iter(m.values()))))}
+    for k in metrics_lib.METRIC_NAMES:
+        v = np.asarray(m[k], np.float64)
+        if k in ("success", "collision", "fall", "diverged", "timeout"):
+            out[f"{k}_rate"] = float(v.mean()) if len(v) else None
+            continue
+        fin = v[np.isfinite(v)]
+        out[k] = {"mean": _num(fin.mean()) if len(fin) else None,
+                  "std": _num(fin.std()) if len(fin) else None,
+                  "median": _num(np.median(fin)) if len(fin) else None, "count": int(len(fin))}
+    return out
+
+
+def _layout_record(layout) -> dict:
+    o = layout.obstacles
+    act = np.asarray(o.active)
+    return {"start": np.asarray(layout.start).tolist(), "goal": np.asarray(layout.goal).tolist(),
+            "obstacles": [{"kind": obs_lib.KIND_NAMES[int(o.kind[i])],
+                           "pos": np.asarray(o.pos[i]).tolist(),
+                           "yaw": float(o.yaw[i]), "size": np.asarray(o.size[i]).tolist(),
+                           "vel": np.asarray(o.vel[i]).tolist(), "human": bool(o.human[i])}
+                          for i in np.flatnonzero(act)]}
+
+
+def _index(tree, i):
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+def evaluate(policies: Sequence[Policy], scenarios: Sequence[str], *, trials: int = 30,
+             ablation_runs: int = 10, seed: int = 0, max_steps: int | None = None,
+             goal_speed: float = DEFAULT_GOAL_SPEED, env_cfg=None, out_dir: str | None = None,
+             plot_trials: int = 4, log=print) -> dict:
+    """Runs every policy on the same layouts; returns (and writes) the results dict."""
+    for s in scenarios:
+        if s not in scen.SCENARIOS:
+            raise ValueError(f"unknown scenario {s!r}; known scenarios: "
+                             f"{', '.join(scen.SCENARIOS)}")
+    if not policies:
+        raise ValueError("no policy to evaluate: give --checkpoint and/or --policy scripted")
+    names = [p.name for p in policies]
+    if len(set(names)) != len(names):
+        raise ValueError(f"policy names must be unique: {names}")
+    if env_cfg is None:
+        mjx = [p for p in policies if p.kind == "mjx"]
+        env_cfg = mjx[0].env_cfg if mjx else default_env_config()
+    slot_kinds = slot_kinds_of(env_cfg)
+    batch = make_batch(scenarios, trials, ablation_runs, seed, slot_kinds,
+                       float(env_cfg.ctrl_dt), max_steps)
+    layouts_np = jax.device_get(batch.layouts)
+
+    results, trajs = {}, {}
+    for p in policies:
+        traj, m = run_policy(p, batch, goal_speed=goal_speed, env_cfg=env_cfg, log=log)
+        trajs[p.name] = traj
+        per = {}
+        for s in scenarios:
+            sl = batch.slices[s]
+            ms = {k: np.asarray(v)[sl] for k, v in m.items()}
+            per[s] = {"summary": summarize(ms),
+                      "trials": [{k: _num(ms[k][i]) for k in metrics_lib.METRIC_NAMES}
+                                 for i in range(sl.stop - sl.start)]}
+        results[p.name] = per
+
+    out = {
+        "settings": {"seed": seed, "trials": trials, "ablation_runs": ablation_runs,
+                     "goal_speed": goal_speed, "ctrl_dt": float(env_cfg.ctrl_dt),
+                     "max_steps": batch.limit_steps, "scenarios": list(scenarios),
+                     "unsafe_distance": metrics_lib.UNSAFE_DISTANCE,
+                     "comfort_distance": metrics_lib.COMFORT_DISTANCE},
+        "policies": {p.name: {"kind": p.kind, "source": p.source,
+                              **({"planner": p.planner} if p.planner else {})}
+                     for p in policies},
+        "scenarios": {s: {"title": scen.SCENARIO_TITLES[s], "time_limit_s": scen.TIME_LIMIT_S[s],
+                          "layouts": [_layout_record(_index(layouts_np, i))
+                                      for i in range(batch.slices[s].start,
+                                                     batch.slices[s].stop)]}
+                      for s in scenarios},
+        "results": results,
+    }
+    table = markdown_tables(out)
+    out["markdown"] = table
+    if out_dir:
+        os.makedirs(out_dir, exist_ok=True)
+        with open(os.path.join(out_dir, "results.json"), "w") as f:
+            json.dump(out, f, indent=1)
+        with open(os.path.join(out_dir, "results.md"), "w") as f:
+            f.write(table)
+        out["plots"] = plot_trajectories(out_dir, batch, layouts_np, trajs,
+                                         [p.name for p in policies],
+                                         goal_radius=float(env_cfg.goal_radius),
+                                         num_trials=plot_trials, dt=float(env_cfg.ctrl_dt))
+    return out
+
+
+def _pct(x):
+    return "n/a" if x is None else f"{100.0 * x:.0f}%"
+
+
+def _sec(d):
+    if d is None or d.get("mean") is None:
+        return "n/a"
+    return f"{d['mean']:.2f} ± {d['std']:.2f} s"
+
+
+def _val(d, fmt="{:.2f}"):
+    return "n/a" if d is None or d.get("mean") is None else fmt.format(d["mean"])
+
+
+def markdown_tables(out: dict) -> str:
+    """The paper's tables (success rates; ablation unsafe / uncomfortable times) plus a
+    details table."""
+    res, pols = out["results"], list(out["results"])
+    scs = out["settings"]["scenarios"]
+    lines = []
+    main = [s for s in scs if s != "ablation"]
+    if main:
+        n = out["settings"]["trials"]
+        lines += [f"### Success rates (%) across evaluation scenarios ({n} trials each)", "",
+                  "| Scenario | " + " | ".join(pols) + " |",
+                  "|---|" + "---|" * len(pols)]
+        for s in main:
+            lines.append(f"| {scen.SCENARIO_TITLES[s]} | " + " | ".join(
+                _pct(res[p][s]["summary"]["success_rate"]) for p in pols) + " |")
+        lines.append("")
+    if "ablation" in scs:
+        n = out["settings"]["ablation_runs"]
+        lines += [f"### Safety and comfort violation times on the ablation course "
+                  f"({n} runs, mean ± std per run)", "",
+                  "| Policy | Time in Unsafe Space (D_obs < 0.6 m) | Time in Uncomfortable "
+                  "Space (0.6 <= D_obs < 1.2 m) | Success |", "|---|---|---|---|"]
+        for p in pols:
+            sm = res[p]["ablation"]["summary"]
+            lines.append(f"| {p} | {_sec(sm['time_unsafe'])} | {_sec(sm['time_uncomfortable'])}"
+                         f" | {_pct(sm['success_rate'])} |")
+        lines.append("")
+    lines += ["### Details (means over trials; time to goal over successful trials)", "",
+              "| Scenario | Policy | Success | Collision | Fall | Timeout | Unsafe s | "
+              "Uncomf. s | Min D_obs m | Time to goal s | Path m | Speed m/s | "
+              "Approach mean/max m/s | Accel RMS | Jerk RMS |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for s in scs:
+        for p in pols:
+            sm = res[p][s]["summary"]
+            am, ax = sm["approach_speed_mean"], sm["approach_speed_max"]
+            lines.append(
+                f"| {s} | {p} | {_pct(sm['success_rate'])} | {_pct(sm['collision_rate'])} | "
+                f"{_pct(sm['fall_rate'])} | {_pct(sm['timeout_rate'])} | "
+                f"{_val(sm['time_unsafe'])} | {_val(sm['time_uncomfortable'])} | "
+                f"{_val(sm['min_d_obs'])} | {_val(sm['time_to_goal'], '{:.1f}')} | "
+                f"{_val(sm['path_length'])} | {_val(sm['mean_speed'])} | "
+                f"{_val(am)}/{_val(ax)} | {_val(sm['accel_rms'], '{:.1f}')} | "
+                f"{_val(sm['jerk_rms'], '{:.0f}')} |")
+    return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------------------- plots
+def draw_obstacles(ax, layout, time_limit: float | None = None) -> None:
+    """Footprints of a layout's active obstacles (one trial, numpy) on ``ax``: boxes as
+    rotated rectangles, round shapes as circles; suspended ones (bottom above 5 cm)
+    hatched with a dashed edge; people with their heading and (dotted) track."""
+    from matplotlib import patches
+
+    o = layout.obstacles
+    for i in np.flatnonzero(np.asarray(o.active)):
+        kind, pos, size = int(o.kind[i]), np.asarray(o.pos[i]), np.asarray(o.size[i])
+        human = bool(o.human[i])
+        if kind == obs_lib.BOX:
+            bottom = pos[2] - size[2]
+        elif kind in (obs_lib.CAPSULE, obs_lib.CYLINDER):
+            bottom = pos[2] - size[1] - (size[0] if kind == obs_lib.CAPSULE else 0.0)
+        else:
+            bottom = pos[2] - size[0]
+        hanging = bottom > 0.05
+        style = dict(facecolor="tab:red" if human else "0.55", alpha=0.5 if hanging else 0.8,
+                     edgecolor="k", linewidth=0.8, hatch="//" if hanging else None,
+                     linestyle="--" if hanging else "-")
+        if kind == obs_lib.BOX:
+            c, s = math.cos(float(o.yaw[i])), math.sin(float(o.yaw[i]))
+            corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * size[:2]
+            pts = corners @ np.array([[c, s], [-s, c]]) + pos[:2]
+            ax.add_patch(patches.Polygon(pts, closed=True, **style))
+        else:
+            ax.add_patch(patches.Circle(pos[:2], size[0], **style))
+        v = np.asarray(o.vel[i])[:2]
+        if np.linalg.norm(v) > 1e-3:
+            ax.arrow(pos[0], pos[1], v[0], v[1], width=0.02, color="tab:red",
+                     length_includes_head=True)
+            if time_limit:
+                end = pos[:2] + v * time_limit
+                ax.plot([pos[0], end[0]], [pos[1], end[1]], ":", color="tab:red", lw=0.8)
+
+
+def plot_trajectories(out_dir: str, batch: Batch, layouts, trajs: dict, policy_names,
+                      goal_radius: float = 0.5, num_trials: int = 4,
+                      dt: float = 0.02) -> list[str]:
+    """One PNG per scenario: the first ``num_trials`` layouts, every policy's path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    files = []
+    for s in batch.scenarios:
+        sl = batch.slices[s]
+        idx = list(range(sl.start, min(sl.stop, sl.start + num_trials)))
+        fig, axes = plt.subplots(len(idx), 1, figsize=(9, 3.6 * len(idx)), squeeze=False)
+        for row, i in enumerate(idx):
+            ax = axes[row, 0]
+            lay = _index(layouts, i)
+            draw_obstacles(ax, lay, time_limit=batch.limit_steps[s] * dt)
+            st, g = np.asarray(lay.start), np.asarray(lay.goal)
+            ax.plot(st[0], st[1], "ko", ms=6)
+            ax.arrow(st[0], st[1], 0.4 * math.cos(st[2]), 0.4 * math.sin(st[2]), width=0.015,
+                     color="k")
+            ax.add_patch(plt.Circle(g, goal_radius, fill=False, color="g", lw=1.2))
+            ax.plot(g[0], g[1], "g*", ms=12)
+            for j, name in enumerate(policy_names):
+                tr = _index(trajs[name], i)
+                alive = np.asarray(tr.alive, bool)
+                xy = np.concatenate([st[None, :2], np.asarray(tr.xy)[alive]], 0)
+                col = colors[j % len(colors)]
+                ax.plot(xy[:, 0], xy[:, 1], "-", color=col, lw=1.8,
+                        label=name if row == 0 else None)
+                if np.any(np.asarray(tr.collision) & alive):
+                    ax.plot(xy[-1, 0], xy[-1, 1], "x", color=col, ms=10, mew=2.5)
+            ax.set_aspect("equal")
+            ax.set_title(f"{scen.SCENARIO_TITLES[s]} - trial {i - sl.start}", fontsize=9)
+            ax.grid(alpha=0.3)
+            xs = [st[0], g[0]]
+            ax.set_xlim(min(xs) - 1.5, max(xs) + 1.5)
+            ax.set_ylim(min(st[1], g[1]) - 2.5, max(st[1], g[1]) + 2.5)
+        axes[0, 0].legend(loc="upper left", fontsize=8)
+        fig.tight_layout()
+        path = os.path.join(out_dir, f"trajectories_{s}.png")
+        fig.savefig(path, dpi=90)
+        plt.close(fig)
+        files.append(path)
+    return files
+
+
+# ------------------------------------------------------------------------------ CLI
+def parse_scenarios(spec: str) -> list[str]:
+    if spec.strip() == "all":
+        return list(scen.SCENARIOS)
+    names = [s.strip() for s in spec.split(",") if s.strip()]
+    for s in names:
+        scen._check_name(s)  # noqa: SLF001
+    return names
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m shc.evaluate",
+                                 description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", action="append", default=[], metavar="[NAME=]DIR",
+                    help="policy checkpoint / export / workdir (repeat to compare)")
+    ap.add_argument("--policy", action="append", default=[],
+                    choices=("scripted",) + scripted.PLANNERS,
+                    help="scripted reference(s): 'scripted' = potential_field and blind")
+    ap.add_argument("--scenarios", default="all", help="all | comma-separated names "
+                    f"({', '.join(scen.SCENARIOS)})")
+    ap.add_argument("--trials", type=int, default=30)
+    ap.add_argument("--ablation-runs", type=int, default=10)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default="eval")
+    ap.add_argument("--max-steps", type=int, default=None,
+                    help="step limit of every scenario (default: each scenario's time limit)")
+    ap.add_argument("--goal-speed", type=float, default=DEFAULT_GOAL_SPEED)
+    ap.add_argument("--plot-trials", type=int, default=4)
+    return ap
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    args = build_parser().parse_args(argv)
+    try:
+        scenarios = parse_scenarios(args.scenarios)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    policies = [checkpoint_policy(c) for c in args.checkpoint]
+    for w in args.policy:
+        policies += [p for p in scripted_policies(w) if p.name not in {q.name for q in policies}]
+    if not policies:
+        raise SystemExit("error: nothing to evaluate: give --checkpoint DIR and/or "
+                         "--policy scripted")
+    out = evaluate(policies, scenarios, trials=args.trials, ablation_runs=args.ablation_runs,
+                   seed=args.seed, max_steps=args.max_steps, goal_speed=args.goal_speed,
+                   out_dir=args.out, plot_trials=args.plot_trials)
+    print(out["markdown"])
+    print(f"wrote {os.path.join(args.out, 'results.json')}, "
+          f"{os.path.join(args.out, 'results.md')} and {len(out.get('plots', []))} plot(s)")
+    return out
+
+
+if __name__ == "__main__":
+    main()
