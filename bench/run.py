@@ -108,6 +108,41 @@ def bench_env(env, n, steps, repeats, name):
     return _row(name, n, steps, c, t)
 
 
+def bench_train(n, rays, repeats, variant="p3o_cbf"):
+    """The full training step (rollout + GAE + update) of ``variant``."""
+    from configs import g1 as g1_configs
+    from shc.agents import learner as learner_lib
+    from shc.lidar import sensor
+    cfg = g1_configs.get_config(variant)
+    with cfg.unlocked():
+        cfg.train.num_envs = n
+        if rays:
+            lc = sensor.default_config()
+            lc.enabled = True
+            lc.n_rays = rays
+            cfg.env.lidar = lc
+    from shc.envs import nav
+    env = nav.NavEnv(cfg.env)
+    init, train_step = learner_lib.make_train_step(env, cfg)
+    t0 = time.perf_counter()
+    state = init(jax.random.PRNGKey(0))
+    jax.block_until_ready(state)
+    init_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    state, m = train_step(state)
+    jax.block_until_ready(state)
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        state, m = train_step(state)
+        jax.block_until_ready(state)
+        times.append(time.perf_counter() - t0)
+    steps = int(cfg.train.unroll_length)
+    return _row(f"train step {variant}, LiDAR {rays or 0} rays", n, steps, compile_s,
+                float(np.median(times)), dict(init_s=round(init_s, 1)))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", required=True)
@@ -131,6 +166,15 @@ def main(argv=None):
     lidar_envs = {}
     for n in envs:
         print(f"== {n} envs", flush=True)
+        if "train" in only:
+            for r in [int(x) for x in a.lidar_rays.split(",")]:
+                try:
+                    rows.append(bench_train(n, r, a.repeats))
+                except Exception as e:  # noqa: BLE001 - report and go on with the rest
+                    import traceback
+                    traceback.print_exc()
+                    rows.append(dict(name=f"train step LiDAR {r}", num_envs=n, compile_s=0,
+                                     env_steps_per_s=0, peak_mem_gib=None, error=repr(e)))
         if "floor" in only:
             rows.append(bench_floor(base, n, a.steps, a.repeats))
         if "env" in only:
