@@ -17,8 +17,10 @@ The task: a point in the plane starts near ``(-1, 0)`` and must reach the goal
 at ``(1, 0)``. The action is a velocity command in ``[-1, 1]^2`` (clipped, then
 norm-clipped to 1), scaled by ``max_step`` per step. The reward is the progress
 towards the goal (``+1`` per step when moving straight at full speed) plus a
-bonus when the goal is reached. A hazard disc sits on the straight line between
-start and goal: cost ``"hazard"`` is 1 for every step that ends inside it. A
+bonus when the goal is reached, minus a small action penalty. A hazard disc
+(radius ``hazard_radius``, centre ``(0, hazard_offset)``) blocks the straight line
+between start and goal: cost ``"hazard"`` is 1 for every step that ends inside it.
+The small offset breaks the up/down symmetry so one detour side is shorter. A
 second cost ``"wall"`` is 1 for every step that ends with ``|y| > wall_y``, so a
 detour around the hazard must stay reasonably tight. The greedy (reward-only)
 policy walks straight through the hazard; the constrained optimum walks around.
@@ -60,7 +62,8 @@ def default_config() -> ml_collections.ConfigDict:
     c.episode_length = 40
     c.history = 3
     c.max_step = 0.1
-    c.hazard_radius = 0.5
+    c.hazard_radius = 0.4
+    c.hazard_offset = 0.15  # y of the hazard centre (off-axis: one detour side is shorter)
     c.wall_y = 0.9
     c.goal_radius = 0.15
     c.goal_bonus = 2.0
@@ -108,6 +111,7 @@ class ToyEnv:
         self.history = int(get("history"))
         self.max_step = float(get("max_step"))
         self.hazard_radius = float(get("hazard_radius"))
+        self.hazard_offset = float(get("hazard_offset"))
         self.wall_y = float(get("wall_y"))
         self.goal_radius = float(get("goal_radius"))
         self.goal_bonus = float(get("goal_bonus"))
@@ -139,7 +143,7 @@ class ToyEnv:
     # -- protocol -----------------------------------------------------------------
     def default_params(self) -> ToyParams:
         return ToyParams(goal=jnp.array([1.0, 0.0], jnp.float32),
-                         hazard_center=jnp.array([0.0, 0.0], jnp.float32),
+                         hazard_center=jnp.array([0.0, self.hazard_offset], jnp.float32),
                          hazard_radius=jnp.asarray(self.hazard_radius, jnp.float32))
 
     def reset(self, params: ToyParams, key: jax.Array) -> ToyState:

@@ -1,0 +1,159 @@
+"""Training configs: ``get_config(variant)``.
+
+Variants:
+  * ``p3o_cbf`` (default): normalized P3O, all costs (LDCBF, distance, joint limit,
+    self-collision), comfort rewards on -- the paper's method.
+  * ``p3o``: P3O with the distance / joint-limit / self-collision costs, no CBF cost,
+    no comfort rewards (the paper's "P3O" ablation).
+  * ``ppo_shaping``: plain PPO; the env folds proximity penalties into the reward
+    (``env.reward_shaping``), no comfort rewards ("PPO-RewardShaping").
+  * ``ppo_lag``: like ``p3o_cbf`` but PPO-Lagrangian.
+  * ``smoke``: ``p3o_cbf`` with a tiny network, 4 envs and a short unroll; runs the
+    real G1 env for a few steps on a CPU in a couple of minutes.
+  * ``toy``: P3O on the point-mass CMDP of ``shc.envs.toy`` (no MuJoCo needed).
+
+Use: ``python -m shc.train --config configs/g1.py:p3o_cbf --workdir runs/x
+--config.train.num_envs=2048``. The returned config is locked: overrides must name
+existing fields.
+
+Per-cost settings (``agent.kappa``, ``agent.cost_limit``) map cost names to values;
+costs missing from the mapping use ``agent.default_kappa`` /
+``agent.default_cost_limit``, and names the env does not have are ignored. Cost
+limits ``d_j`` are in units of the discounted cumulative cost ``J_C``; the learner
+compares ``(1 - cost_gamma) d_j`` with the batch mean per-step cost.
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+VARIANTS = ("p3o_cbf", "p3o", "ppo_shaping", "ppo_lag", "smoke", "toy")
+G1_COSTS = ("cbf", "distance", "joint_limit", "self_collision")
+
+
+def _network(**kw) -> ml_collections.ConfigDict:
+    n = ml_collections.ConfigDict()
+    n.point_hidden = (64, 128)    # PointNet shared MLP widths
+    n.lidar_embed = 64            # LiDAR embedding (paper: 64-d)
+    n.gru_size = 128
+    n.actor_hidden = (512, 256, 128)
+    n.critic_hidden = (512, 256, 128)
+    n.activation = "elu"
+    n.init_log_std = 0.0
+    n.value_grad_to_perception = True
+    n.remat_encoder = True        # recompute point features in backprop (memory)
+    n.update(kw)
+    return n
+
+
+def _agent(cost_names, **kw) -> ml_collections.ConfigDict:
+    a = ml_collections.ConfigDict()
+    a.algo = "p3o"                # p3o | ppo | ppo_lag
+    a.kappa = ml_collections.ConfigDict({n: 1.0 for n in cost_names})
+    a.default_kappa = 1.0
+    a.cost_limit = ml_collections.ConfigDict({n: 0.0 for n in cost_names})  # paper: d_j = 0
+    a.default_cost_limit = 0.0
+    a.clip_eps = 0.2
+    a.gamma = 0.99
+    a.gae_lambda = 0.95
+    a.cost_gamma = 0.99
+    a.cost_gae_lambda = 0.95
+    a.learning_rate = 1e-3
+    a.lr_schedule = "adaptive"    # constant | adaptive (KL-adaptive, rsl_rl style)
+    a.desired_kl = 0.01
+    a.lr_min = 1e-5
+    a.lr_max = 1e-2
+    a.entropy_coef = 0.005
+    a.value_coef = 1.0
+    a.cost_value_coef = 1.0
+    a.value_clip = 0.2            # 0 disables value clipping
+    a.max_grad_norm = 1.0
+    a.num_epochs = 5
+    a.num_minibatches = 4
+    a.adv_eps = 1e-8
+    a.cost_adv_std_min = 0.0      # floor on σ_C (0: the paper's plain normalization)
+    a.timeout_bootstrap = "final_value"   # final_value | drop (Brax-style)
+    a.lagrange_lr = 0.05
+    a.lagrange_init = 0.0
+    a.lagrange_max = 100.0
+    a.normalize_obs = True
+    a.obs_norm_keys = ("proprio", "privileged")
+    a.obs_clip = 5.0
+    a.network = _network()
+    a.update(kw)
+    return a
+
+
+def _train(**kw) -> ml_collections.ConfigDict:
+    t = ml_collections.ConfigDict()
+    t.num_envs = 4096
+    t.unroll_length = 24
+    t.num_train_steps = 10000
+    t.seed = 0
+    t.log_every = 10              # train steps between progress lines / TensorBoard
+    t.eval_every = 0              # train steps between eval-hook calls (0: never)
+    t.eval_hook = ""              # "module:function", see shc.train.make_eval_hook
+    t.checkpoint_every_minutes = 20.0
+    t.keep_checkpoints = 3
+    t.checkpoint_env_state = True  # False: small checkpoints, envs re-reset on resume
+    t.export_policy = True        # write <workdir>/policy at the end
+    t.update(kw)
+    return t
+
+
+def _g1_env(costs, comfort: bool, shaping: bool) -> ml_collections.ConfigDict:
+    from shc.envs import nav  # only the G1 variants need MuJoCo
+
+    env = nav.default_config()
+    with env.unlocked():
+        env.kind = "g1"
+        env.costs = tuple(costs)
+        env.comfort_rewards = bool(comfort)
+        env.reward_shaping = bool(shaping)
+    return env
+
+
+def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
+    variant = variant or "p3o_cbf"
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown config variant {variant!r}; choose one of {VARIANTS}")
+    c = ml_collections.ConfigDict()
+    c.variant = variant
+    if variant == "toy":
+        from shc.envs import toy
+
+        c.env = toy.default_config()
+        names = ("hazard", "wall")
+        c.agent = _agent(
+            names, learning_rate=3e-3, lr_schedule="constant", num_epochs=4,
+            num_minibatches=4, gamma=0.95, cost_gamma=0.95, entropy_coef=0.001,
+            cost_adv_std_min=0.05,
+            network=_network(point_hidden=(16,), lidar_embed=16, gru_size=16,
+                             actor_hidden=(64, 64), critic_hidden=(64, 64),
+                             init_log_std=-0.5, remat_encoder=False))
+        c.train = _train(num_envs=64, unroll_length=32, num_train_steps=150, log_every=10,
+                         checkpoint_every_minutes=5.0)
+    else:
+        if variant in ("p3o_cbf", "ppo_lag", "smoke"):
+            c.env = _g1_env(G1_COSTS, comfort=True, shaping=False)
+        elif variant == "p3o":
+            c.env = _g1_env(("distance", "joint_limit", "self_collision"), comfort=False,
+                            shaping=False)
+        else:  # ppo_shaping: proximity folded into the reward, costs only logged
+            c.env = _g1_env(G1_COSTS, comfort=False, shaping=True)
+        c.agent = _agent(G1_COSTS)
+        c.train = _train()
+        if variant == "ppo_shaping":
+            c.agent.algo = "ppo"
+        elif variant == "ppo_lag":
+            c.agent.algo = "ppo_lag"
+        elif variant == "smoke":
+            c.agent.network = _network(point_hidden=(16,), lidar_embed=16, gru_size=16,
+                                       actor_hidden=(32,), critic_hidden=(32,),
+                                       remat_encoder=False)
+            c.agent.num_epochs = 1
+            c.agent.num_minibatches = 2
+            c.train = _train(num_envs=4, unroll_length=4, num_train_steps=3, log_every=1,
+                             checkpoint_every_minutes=1.0)
+    c.lock()
+    return c

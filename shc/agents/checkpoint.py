@@ -1,0 +1,481 @@
+"""Checkpoints: Orbax save/restore of the whole training state, and a small policy export.
+
+Training checkpoints (:class:`Checkpointer`) live in ``<dir>/<step>/`` as two
+Orbax items managed by an ``orbax.checkpoint.CheckpointManager`` (keeps the last
+``max_to_keep``):
+
+* ``state``: every array leaf of the :class:`~shc.agents.learner.TrainState` --
+  params, optimizer state, normalizer, rng, counters, Lagrange multipliers,
+  curriculum and (unless ``include_env_state=False``) the rollout state: env
+  states, GRU carries, episode accumulators. Leaves are stored flat
+  (``leaf_00000`` ...) so any env-state pytree works.
+* ``meta`` (JSON): format version, the config, the env spec (observation spec,
+  action size, cost names), every leaf's path / shape / dtype / CRC32, and
+  whether the env state is included.
+* ``shc_files.json``: size and CRC32 of every file Orbax wrote for ``state``,
+  checked before any array is read (a damaged file is reported as such instead of
+  surfacing as a tensorstore error).
+
+Restoring checks, before reading any array, that the checkpoint is compatible with
+the current run -- algorithm, network sizes, observation spec, action size, cost
+names, env kind, number of envs (when env states are stored), then every leaf's
+shape and dtype -- and raises :class:`CheckpointError` naming each mismatch. Any
+unreadable / truncated file or a CRC mismatch raises :class:`CheckpointError`
+saying the checkpoint is corrupted. Other config changes (learning rate, number of
+training steps, kappa, ...) are allowed on resume.
+
+Policy export (:func:`export_policy`, :func:`load_policy`): ``policy.msgpack``
+(params + normalizer, flax.serialization) and ``policy.json`` (config + spec),
+each written to a temporary file and renamed into place.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import zlib
+from typing import Any, Mapping
+
+import flax.serialization
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+FORMAT_VERSION = 1
+EXPORT_FORMAT_VERSION = 1
+POLICY_FILE = "policy.msgpack"
+POLICY_META = "policy.json"
+MANIFEST = "shc_files.json"
+
+# Config entries that must match between a checkpoint and the run restoring it.
+COMPAT_KEYS = ("agent.algo", "agent.network", "env.kind")
+# agent.network entries that do not change the parameters or the function computed
+# (initialization and memory / gradient-routing switches) may differ on resume.
+NETWORK_FREE_KEYS = ("init_log_std", "remat_encoder", "value_grad_to_perception")
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is incompatible with the current config, or corrupted."""
+
+
+# --------------------------------------------------------------------------------------
+# helpers
+
+
+def config_to_dict(cfg) -> dict:
+    """ConfigDict / mapping -> JSON-able nested dict (tuples become lists)."""
+    if hasattr(cfg, "to_dict"):
+        cfg = cfg.to_dict()
+    return json.loads(json.dumps(cfg, default=_json_default))
+
+
+def _json_default(o):
+    if isinstance(o, (np.generic,)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if hasattr(o, "to_dict"):
+        return o.to_dict()
+    if isinstance(o, (set, frozenset)):
+        return sorted(o)
+    return str(o)
+
+
+def _lookup(d: Mapping, dotted: str):
+    cur: Any = d
+    for part in dotted.split("."):
+        if not isinstance(cur, Mapping) or part not in cur:
+            return None
+        cur = cur[part]
+    return cur
+
+
+def _diff(a, b, prefix: str) -> list[str]:
+    """Human-readable differences between two JSON-like values."""
+    if isinstance(a, Mapping) and isinstance(b, Mapping):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += _diff(a.get(k), b.get(k), f"{prefix}.{k}")
+        return out
+    if a != b:
+        return [f"{prefix}: checkpoint has {json.dumps(a)}, current config has {json.dumps(b)}"]
+    return []
+
+
+def _leaves(tree) -> list[tuple[str, Any]]:
+    flat, _ = jax.tree_util.tree_flatten_with_path(tree)
+    return [(jax.tree_util.keystr(p), leaf) for p, leaf in flat]
+
+
+def _leaf_info(path: str, x) -> dict:
+    return {"path": path, "shape": [int(d) for d in np.shape(x)],
+            "dtype": str(jnp.dtype(getattr(x, "dtype", np.asarray(x).dtype)))}
+
+
+def _crc(x: np.ndarray) -> int:
+    return zlib.crc32(np.ascontiguousarray(x).view(np.uint8).reshape(-1).data) & 0xFFFFFFFF
+
+
+def _file_crc(path: str) -> int:
+    crc = 0
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            crc = zlib.crc32(chunk, crc)
+    return crc & 0xFFFFFFFF
+
+
+def _file_manifest(root: str) -> dict:
+    out = {}
+    for dirpath, _, files in os.walk(root):
+        for name in files:
+            full = os.path.join(dirpath, name)
+            out[os.path.relpath(full, root)] = [os.path.getsize(full), _file_crc(full)]
+    return out
+
+
+def _atomic_write(path: str, data: bytes) -> None:
+    tmp = f"{path}.tmp.{os.getpid()}"
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def check_compatible(meta: Mapping, cfg_dict: Mapping, spec: Mapping,
+                     include_env_state: bool, where: str = "checkpoint") -> None:
+    """Raise :class:`CheckpointError` listing every incompatibility of ``meta`` with
+    the current config / spec."""
+    problems = []
+    version = meta.get("format_version")
+    if version != FORMAT_VERSION:
+        problems.append(f"format_version: checkpoint has {version}, this code reads "
+                        f"{FORMAT_VERSION}")
+    saved_cfg = meta.get("config", {})
+    for key in COMPAT_KEYS:
+        a, b = _lookup(saved_cfg, key), _lookup(cfg_dict, key)
+        if key == "agent.network" and isinstance(a, Mapping) and isinstance(b, Mapping):
+            a = {k: v for k, v in a.items() if k not in NETWORK_FREE_KEYS}
+            b = {k: v for k, v in b.items() if k not in NETWORK_FREE_KEYS}
+        problems += _diff(a, b, key)
+    if include_env_state and meta.get("includes_env_state"):
+        problems += _diff(_lookup(saved_cfg, "train.num_envs"),
+                          _lookup(cfg_dict, "train.num_envs"), "train.num_envs")
+    saved_spec = meta.get("spec", {})
+    problems += _diff(saved_spec, json.loads(json.dumps(spec)), "spec")
+    if problems:
+        raise CheckpointError(
+            f"{where} is incompatible with the current configuration:\n  - "
+            + "\n  - ".join(problems))
+
+
+# --------------------------------------------------------------------------------------
+# training checkpoints
+
+
+class Checkpointer:
+    """Orbax ``CheckpointManager`` around :class:`~shc.agents.learner.TrainState`.
+
+    Args:
+      directory: where the step folders go (created if missing).
+      max_to_keep: keep the last K checkpoints (None: all).
+      include_env_state: store the rollout state (env states, GRU carries, episode
+        accumulators). Without it checkpoints are small, and :meth:`restore` returns a
+        state with ``rollout=None`` that the caller fills with fresh resets.
+      read_only: open an existing folder for reading only (no directory creation).
+    """
+
+    def __init__(self, directory: str, max_to_keep: int | None = 3,
+                 include_env_state: bool = True, read_only: bool = False):
+        import orbax.checkpoint as ocp  # local: only checkpointing needs orbax
+
+        self._ocp = ocp
+        self.directory = os.path.abspath(os.fspath(directory))
+        self.include_env_state = bool(include_env_state)
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=int(max_to_keep) if max_to_keep else None,
+            enable_async_checkpointing=False, create=not read_only, read_only=read_only)
+        self.manager = ocp.CheckpointManager(self.directory, options=options,
+                                             item_names=("state", "meta"))
+
+    # -- queries ----------------------------------------------------------------------
+    def all_steps(self) -> list[int]:
+        self.manager.reload()
+        return list(self.manager.all_steps())
+
+    def latest_step(self) -> int | None:
+        self.manager.reload()
+        return self.manager.latest_step()
+
+    def read_meta(self, step: int | None = None) -> dict:
+        step = self._resolve(step)
+        try:
+            out = self.manager.restore(step, args=self._ocp.args.Composite(
+                meta=self._ocp.args.JsonRestore()))
+            meta = out["meta"]
+        except Exception as e:  # noqa: BLE001 - orbax raises many types here
+            raise CheckpointError(
+                f"checkpoint {self.directory}/{step} is corrupted: cannot read its metadata "
+                f"({type(e).__name__}: {e})") from e
+        if not isinstance(meta, Mapping) or "leaves" not in meta:
+            raise CheckpointError(f"checkpoint {self.directory}/{step} is corrupted: its "
+                                  "metadata is not a shc checkpoint record")
+        return dict(meta)
+
+    def _resolve(self, step):
+        if step is None:
+            step = self.latest_step()
+            if step is None:
+                raise CheckpointError(f"no checkpoint in {self.directory}")
+        return int(step)
+
+    # -- save -------------------------------------------------------------------------
+    def save(self, step: int, state, cfg, spec: Mapping, force: bool = True) -> None:
+        """Write ``state`` as checkpoint ``step`` (synchronously)."""
+        ocp = self._ocp
+        if not self.include_env_state:
+            state = state.replace(rollout=None)
+        leaves = _leaves(state)
+        host = jax.device_get([x for _, x in leaves])
+        arrays, infos = {}, []
+        for i, ((path, _), x) in enumerate(zip(leaves, host)):
+            x = np.asarray(x)
+            info = _leaf_info(path, x)
+            if x.size:
+                name = f"leaf_{i:05d}"
+                arrays[name] = x
+                info["name"] = name
+                info["crc32"] = _crc(x)
+            infos.append(info)
+        meta = {"format_version": FORMAT_VERSION, "step": int(step),
+                "config": config_to_dict(cfg), "spec": json.loads(json.dumps(spec)),
+                "includes_env_state": self.include_env_state,
+                "normalizer_keys": sorted(getattr(state, "normalizer", None) or {}),
+                "leaves": infos}
+        if not arrays:
+            raise CheckpointError("nothing to save: the training state has no arrays")
+        self.manager.save(int(step), args=ocp.args.Composite(
+            state=ocp.args.StandardSave(arrays), meta=ocp.args.JsonSave(meta)), force=force)
+        self.manager.wait_until_finished()
+        # File manifest (sizes + CRC32 of the written array files): lets restore detect a
+        # damaged checkpoint before handing it to tensorstore.
+        step_dir = self._step_dir(step)
+        manifest = {"files": _file_manifest(os.path.join(step_dir, "state"))}
+        _atomic_write(os.path.join(step_dir, MANIFEST), json.dumps(manifest).encode())
+
+    def _step_dir(self, step: int) -> str:
+        return os.path.join(self.directory, str(int(step)))
+
+    def verify_files(self, step: int) -> None:
+        """Check the array files of checkpoint ``step`` against its manifest (if any)."""
+        step_dir = self._step_dir(step)
+        path = os.path.join(step_dir, MANIFEST)
+        if not os.path.exists(path):
+            return  # written by an interrupted save: rely on the per-leaf checksums
+        try:
+            with open(path) as f:
+                expected = json.load(f)["files"]
+        except (OSError, ValueError, KeyError) as e:
+            raise CheckpointError(f"checkpoint {step_dir} is corrupted: unreadable file "
+                                  f"manifest ({e})") from e
+        state_dir = os.path.join(step_dir, "state")
+        for rel, (size, crc) in expected.items():
+            f = os.path.join(state_dir, rel)
+            if not os.path.isfile(f):
+                raise CheckpointError(f"checkpoint {step_dir} is corrupted: {rel} is missing")
+            if os.path.getsize(f) != size or _file_crc(f) != crc:
+                raise CheckpointError(f"checkpoint {step_dir} is corrupted: {rel} does not "
+                                      "match its recorded size/checksum")
+
+    # -- restore ----------------------------------------------------------------------
+    def restore_arrays(self, step: int | None = None, meta: Mapping | None = None):
+        """Read every leaf of checkpoint ``step`` as numpy arrays (checks CRCs).
+
+        Returns: (meta, list of arrays in leaf order).
+        """
+        ocp = self._ocp
+        step = self._resolve(step)
+        meta = meta if meta is not None else self.read_meta(step)
+        self.verify_files(step)
+        target = {}
+        for info in meta["leaves"]:
+            if "name" in info:
+                target[info["name"]] = np.zeros(info["shape"], np.dtype(info["dtype"]))
+        try:
+            out = self.manager.restore(step, args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(target)))
+            arrays = out["state"]
+        except Exception as e:  # noqa: BLE001
+            raise CheckpointError(
+                f"checkpoint {self.directory}/{step} is corrupted: reading its arrays failed "
+                f"({type(e).__name__}: {str(e)[:500]})") from e
+        values = []
+        for info in meta["leaves"]:
+            if "name" not in info:
+                values.append(np.zeros(info["shape"], np.dtype(info["dtype"])))
+                continue
+            x = np.asarray(arrays[info["name"]])
+            if list(x.shape) != info["shape"] or _crc(x) != info["crc32"]:
+                raise CheckpointError(
+                    f"checkpoint {self.directory}/{step} is corrupted: leaf {info['path']} "
+                    "does not match its recorded shape/checksum")
+            values.append(x)
+        return meta, values
+
+    def restore(self, template, cfg, spec: Mapping, step: int | None = None):
+        """Restore into the structure of ``template`` (a TrainState from ``init``).
+
+        Returns the restored TrainState (``rollout=None`` if the checkpoint has no env
+        state or ``include_env_state`` is off). Raises :class:`CheckpointError` on an
+        incompatible or corrupted checkpoint.
+        """
+        step = self._resolve(step)
+        meta = self.read_meta(step)
+        where = f"checkpoint {self.directory}/{step}"
+        check_compatible(meta, config_to_dict(cfg), spec, self.include_env_state, where)
+        use_env = self.include_env_state and bool(meta.get("includes_env_state"))
+        if not use_env:
+            template = template.replace(rollout=None)
+        cur = _leaves(template)
+        saved = meta["leaves"]
+        if not use_env and meta.get("includes_env_state"):
+            saved = [s for s in saved if not s["path"].startswith(".rollout")]
+        problems = []
+        cur_paths = [p for p, _ in cur]
+        saved_paths = [s["path"] for s in saved]
+        if cur_paths != saved_paths:
+            missing = [p for p in cur_paths if p not in set(saved_paths)]
+            extra = [p for p in saved_paths if p not in set(cur_paths)]
+            if missing:
+                problems.append("leaves missing from the checkpoint: " + ", ".join(missing[:8])
+                                + (" ..." if len(missing) > 8 else ""))
+            if extra:
+                problems.append("leaves only in the checkpoint: " + ", ".join(extra[:8])
+                                + (" ..." if len(extra) > 8 else ""))
+            if not missing and not extra:
+                problems.append("leaves are in a different order")
+        else:
+            for (path, x), s in zip(cur, saved):
+                info = _leaf_info(path, x)
+                if info["shape"] != s["shape"] or info["dtype"] != s["dtype"]:
+                    problems.append(f"{path}: checkpoint has {s['dtype']}{s['shape']}, current "
+                                    f"state has {info['dtype']}{info['shape']}")
+        if problems:
+            raise CheckpointError(f"{where} does not match the current training state:\n  - "
+                                  + "\n  - ".join(problems[:20]))
+        _, values = self.restore_arrays(step, meta)
+        if not use_env and meta.get("includes_env_state"):
+            values = [v for v, s in zip(values, meta["leaves"])
+                      if not s["path"].startswith(".rollout")]
+        treedef = jax.tree_util.tree_structure(template)
+        return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(v) for v in values])
+
+
+# --------------------------------------------------------------------------------------
+# policy export / load
+
+
+def export_policy(directory: str, params, normalizer, cfg, spec: Mapping) -> str:
+    """Write an inference-only export (params + normalizer + config/spec JSON)."""
+    os.makedirs(directory, exist_ok=True)
+    blob = flax.serialization.to_bytes(
+        jax.device_get({"params": params, "normalizer": normalizer}))
+    meta = {"format_version": EXPORT_FORMAT_VERSION, "config": config_to_dict(cfg),
+            "spec": json.loads(json.dumps(spec)), "normalizer_keys": sorted(normalizer or {}),
+            "crc32": zlib.crc32(blob) & 0xFFFFFFFF}
+    _atomic_write(os.path.join(directory, POLICY_FILE), blob)
+    _atomic_write(os.path.join(directory, POLICY_META), json.dumps(meta, indent=1).encode())
+    return directory
+
+
+def _networks_from_meta(meta: Mapping):
+    from shc.agents import networks as nets_lib
+    from shc.agents import normalizer as norm_lib
+
+    spec = meta["spec"]
+    obs_spec = {k: (tuple(s), jnp.dtype(d)) for k, (s, d) in spec["observation_spec"].items()}
+    agent = meta["config"].get("agent", {})
+    networks = nets_lib.make_networks(obs_spec, spec["action_size"], len(spec["cost_names"]),
+                                      agent.get("network", {}))
+    norm_keys = meta.get("normalizer_keys")
+    if norm_keys is None:
+        norm_keys = agent.get("obs_norm_keys", ("proprio", "privileged"))
+        if not agent.get("normalize_obs", True):
+            norm_keys = ()
+        norm_keys = [k for k in norm_keys if k not in ("lidar", "lidar_mask")]
+    template = {"params": jax.eval_shape(networks.init, jax.random.PRNGKey(0)),
+                "normalizer": norm_lib.init_normalizer(obs_spec, norm_keys)}
+    return networks, template, float(agent.get("obs_clip", 5.0))
+
+
+def _find_checkpoint_dir(path: str) -> str | None:
+    for cand in (path, os.path.join(path, "checkpoints")):
+        if os.path.isdir(cand) and any(n.isdigit() for n in os.listdir(cand)):
+            return cand
+    return None
+
+
+def load_policy(checkpoint_dir: str, step: int | None = None):
+    """Load a deterministic policy from an export dir, a checkpoint dir or a workdir.
+
+    Args:
+      checkpoint_dir: a folder with ``policy.msgpack`` (see :func:`export_policy`), an
+        Orbax checkpoint folder (step sub-folders), or a training workdir holding
+        ``checkpoints/`` (the latest step is used unless ``step``).
+    Returns:
+      ``(policy_fn, params, init_carry)``: ``policy_fn(params, carry, obs) -> (action,
+      carry)`` is pure and jittable (mean action, no sampling); ``obs`` is one
+      observation dict as in the env's ``observation_spec`` (or batched, with a carry
+      of the same leading dims); ``init_carry`` is the unbatched zero carry to pass at
+      every episode start.
+    """
+    from shc.agents.learner import make_policy_fn
+
+    path = os.fspath(checkpoint_dir)
+    export = os.path.join(path, POLICY_FILE)
+    if os.path.exists(export):
+        try:
+            with open(os.path.join(path, POLICY_META)) as f:
+                meta = json.load(f)
+            with open(export, "rb") as f:
+                blob = f.read()
+        except (OSError, ValueError) as e:
+            raise CheckpointError(f"policy export {path} is corrupted or unreadable: {e}") from e
+        if meta.get("format_version") != EXPORT_FORMAT_VERSION:
+            raise CheckpointError(f"policy export {path} has format_version "
+                                  f"{meta.get('format_version')}, expected "
+                                  f"{EXPORT_FORMAT_VERSION}")
+        if (zlib.crc32(blob) & 0xFFFFFFFF) != meta.get("crc32"):
+            raise CheckpointError(f"policy export {path} is corrupted: checksum mismatch")
+        networks, template, obs_clip = _networks_from_meta(meta)
+        try:
+            params = flax.serialization.from_bytes(
+                jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), template), blob)
+        except Exception as e:  # noqa: BLE001
+            raise CheckpointError(f"policy export {path} does not match its config: {e}") from e
+    else:
+        ckpt_dir = _find_checkpoint_dir(path)
+        if ckpt_dir is None:
+            raise CheckpointError(f"{path} holds neither a policy export ({POLICY_FILE}) nor "
+                                  "Orbax checkpoints")
+        ckpt = Checkpointer(ckpt_dir, max_to_keep=None, read_only=True)
+        meta, values = ckpt.restore_arrays(step)
+        networks, template, obs_clip = _networks_from_meta(meta)
+        by_path = {s["path"]: v for s, v in zip(meta["leaves"], values)}
+        leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
+        out = []
+        for p, leaf in leaves:
+            key = jax.tree_util.keystr(p)          # "['params']['actor']..."
+            head, rest = key.split("]", 1)
+            ts_path = "." + head[2:-1] + rest       # ".params['actor']..."
+            if ts_path not in by_path:
+                raise CheckpointError(f"checkpoint {ckpt_dir} lacks {ts_path}; it does not "
+                                      "match its own config")
+            v = by_path[ts_path]
+            if tuple(v.shape) != tuple(leaf.shape):
+                raise CheckpointError(f"checkpoint {ckpt_dir}: {ts_path} has shape {v.shape}, "
+                                      f"its config implies {leaf.shape}")
+            out.append(v)
+        params = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), out)
+    params = jax.tree.map(jnp.asarray, params)
+    return make_policy_fn(networks, obs_clip), params, networks.init_carry(())

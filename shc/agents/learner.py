@@ -1,0 +1,521 @@
+"""On-policy learner: one jitted training step = rollout -> GAE -> epochs of minibatch SGD.
+
+Public API::
+
+    learner = make_learner(env, cfg)           # cfg: the full ConfigDict (agent, train)
+    state = learner.init(key)                  # TrainState
+    state, metrics = learner.train_step(state)
+    init_fn, train_step = make_train_step(env, cfg)   # the same two functions
+
+``train_step`` wraps ``jax.jit(_train_step, donate_argnums=0)`` (the input state is
+donated: do not use it after the call); ``train_step.trace_count()`` tells how many
+times it was traced (1 after any number of calls with same-typed states).
+
+Rollout and resets
+------------------
+The env does not auto-reset. Once per training step the learner builds a *reset
+pool*: one fresh ``env.reset`` state per env (vmapped, new keys). During the
+``unroll_length`` steps of the rollout, an env whose step reports ``done`` swaps
+its state for its pool state (:func:`reset_done_envs`), its GRU carry is zeroed
+before its next policy step and its ``first`` flag is set. An env that ends two
+episodes within one unroll restarts from the same pool state both times (same
+start, same noise); the pool is redrawn every training step, so this only
+correlates starts within one unroll.
+
+Time-outs
+---------
+``agent.timeout_bootstrap = "final_value"`` (default): every rollout step also
+evaluates the critics on the step's *final* observation (``next_state.obs``,
+before any reset swap) with the post-step GRU carry, and GAE bootstraps
+time-outs from that value: ``delta = r + γ V(s_final) - V(s)`` at a time-out,
+``delta = r - V(s)`` at a termination (see :func:`shc.agents.losses.gae`).
+``"drop"`` is the cheaper Brax-style handling (no extra critic pass): the
+time-out transition gets zero advantage and zero loss weight, the steps before
+it bootstrap from the last observation they saw, and the unroll end is
+bootstrapped by one extra critic pass on the state after the unroll.
+
+Minibatches
+-----------
+Minibatches split the *envs* (``num_envs / num_minibatches`` envs each), so every
+minibatch holds whole ``unroll_length`` sequences. The update re-runs the
+network over each sequence from the GRU carry stored at the unroll start
+(truncated BPTT over the unroll, no gradient into that carry), zeroing the carry
+at the same episode starts as the rollout did.
+
+Advantages and the constraint estimate
+--------------------------------------
+Reward and cost advantages are normalized with the mean / std of the *whole*
+rollout batch (``μ``, ``σ`` of P3O; ``agent.cost_adv_std_min`` optionally floors
+the cost ``σ``). ``(1-γ_c) J_Cj`` is estimated by the batch mean per-step cost, so
+the P3O violation term and the Lagrange-multiplier update both use
+``mean_step_cost_j - (1-γ_c) d_j`` (see :func:`shc.agents.losses.constraint_violation`).
+The Lagrange multipliers (``ppo_lag``) are updated once per training step, before
+the SGD epochs, by projected gradient ascent with rate ``agent.lagrange_lr``.
+
+Observation normalization uses the statistics from before the step for both the
+rollout and the update (so the probability ratio starts at exactly 1); the
+statistics are merged with the rollout's observations at the end of the step.
+
+``env.default_params()`` is passed to the jitted step as an argument (not baked in
+as constants) and is not part of the TrainState or of checkpoints.
+
+Curriculum hooks (all optional, looked up on the env with ``hasattr``):
+``env.init_curriculum() -> pytree``; ``env.apply_curriculum(params, cur) ->
+params`` (applied to the env params used for this step's resets and steps);
+``env.update_curriculum(cur, metrics) -> pytree`` (``metrics`` is this step's
+metrics dict, f32 scalars, inside jit). Without them ``state.curriculum = {}``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from shc.agents import losses
+from shc.agents import networks as nets_lib
+from shc.agents import normalizer as norm_lib
+
+ALGOS = ("p3o", "ppo", "ppo_lag")
+TIMEOUT_MODES = ("final_value", "drop")
+LIDAR_KEYS = ("lidar", "lidar_mask")
+
+
+@flax.struct.dataclass
+class RolloutState:
+    """Per-env state carried across training steps (shapes with B = num_envs)."""
+    env_state: Any          # env state pytree, leaves [B, ...]
+    carry: Any              # GRU carry {"gru": f32 [B, G]} or {}
+    first: jax.Array        # f32 [B], 1 where the current obs starts an episode
+    ep_return: jax.Array    # f32 [B] running undiscounted episode return
+    ep_cost: jax.Array      # f32 [B, m] running undiscounted episode cost
+    ep_length: jax.Array    # f32 [B]
+
+
+@flax.struct.dataclass
+class TrainState:
+    params: Any
+    opt_state: Any
+    normalizer: Any
+    rollout: Any            # RolloutState (None only transiently, in checkpoint I/O)
+    rng: jax.Array          # uint32 [2]
+    train_steps: jax.Array  # i32 []
+    env_steps: jax.Array    # u32 [] (wraps after 2^32 env steps; the host loop uses
+                            # train_steps * num_envs * unroll_length)
+    lagrange: jax.Array     # f32 [m] (PPO-Lagrangian multipliers; unused otherwise)
+    curriculum: Any         # env-owned pytree ({} without curriculum hooks)
+
+
+def reset_done_envs(done: jax.Array, env_state, pool_state):
+    """Swap in the pool state for every env whose episode ended.
+
+    Args:
+      done: f32/bool [B], nonzero where the env's episode ended at the last step.
+      env_state: env state pytree with leaves [B, ...] (after the step).
+      pool_state: fresh reset states, same structure and shapes.
+    Returns: the env state with ``pool_state[b]`` wherever ``done[b]``.
+    """
+    d = jnp.asarray(done) > 0
+
+    def sel(fresh, old):
+        mask = d.reshape(d.shape + (1,) * (old.ndim - d.ndim))
+        return jnp.where(mask, fresh, old)
+
+    return jax.tree.map(sel, pool_state, env_state)
+
+
+def per_cost(values: Any, default: float, cost_names) -> np.ndarray:
+    """Resolve a per-cost setting (mapping name -> value, a sequence, or a scalar) to f32 [m]."""
+    m = len(cost_names)
+    if values is None:
+        return np.full(m, default, np.float32)
+    if hasattr(values, "keys"):
+        # Names that are not costs of this env (disabled in its config) are ignored.
+        return np.array([float(values.get(n, default)) for n in cost_names], np.float32)
+    if np.isscalar(values):
+        return np.full(m, float(values), np.float32)
+    arr = np.asarray(values, np.float32).reshape(-1)
+    if arr.size == 1:
+        return np.full(m, float(arr[0]), np.float32)
+    if arr.size != m:
+        raise ValueError(f"per-cost setting {values!r} has {arr.size} entries but the env has "
+                         f"{m} costs {tuple(cost_names)}")
+    return arr
+
+
+def _strong(tree):
+    """Drop weak types so restored and freshly built states hit the same jit cache entry."""
+    return jax.tree.map(lambda x: jnp.asarray(x, jnp.asarray(x).dtype), tree)
+
+
+def _cfg_get(cfg, key, default):
+    return cfg.get(key, default) if hasattr(cfg, "get") else default
+
+
+@dataclasses.dataclass
+class Learner:
+    env: Any
+    cfg: Any
+    networks: nets_lib.Networks
+    optimizer: optax.GradientTransformation
+    env_params: Any
+    cost_names: tuple
+    kappa: np.ndarray
+    cost_limit: np.ndarray
+    init: Callable            # key -> TrainState
+    train_step: Callable      # TrainState -> (TrainState, metrics)
+    init_rollout: Callable    # (key, curriculum) -> RolloutState
+
+    @property
+    def spec(self) -> dict:
+        """Static description checked on checkpoint restore."""
+        return {
+            "observation_spec": {k: [list(s), str(jnp.dtype(d))]
+                                 for k, (s, d) in self.networks.observation_spec.items()},
+            "action_size": int(self.networks.action_size),
+            "cost_names": list(self.cost_names),
+        }
+
+
+def make_optimizer(agent_cfg) -> optax.GradientTransformation:
+    """Adam with global-norm clipping; the learning rate is an injected hyperparameter
+    (``opt_state.hyperparams["learning_rate"]``) so the adaptive-KL schedule can set it."""
+    max_norm = float(_cfg_get(agent_cfg, "max_grad_norm", 1.0))
+
+    def make(learning_rate):
+        parts = []
+        if max_norm > 0:
+            parts.append(optax.clip_by_global_norm(max_norm))
+        parts.append(optax.adam(learning_rate, eps=1e-5))
+        return optax.chain(*parts)
+
+    return optax.inject_hyperparams(make)(learning_rate=float(agent_cfg.learning_rate))
+
+
+def make_learner(env, cfg) -> Learner:
+    """Build the learner for ``env`` (protocol of :mod:`shc.envs.toy`) and a config with
+    ``agent`` and ``train`` sections (see ``configs/g1.py``)."""
+    a, t = cfg.agent, cfg.train
+    algo = str(a.algo)
+    if algo not in ALGOS:
+        raise ValueError(f"agent.algo={algo!r}; expected one of {ALGOS}")
+    timeout_mode = str(_cfg_get(a, "timeout_bootstrap", "final_value"))
+    if timeout_mode not in TIMEOUT_MODES:
+        raise ValueError(f"agent.timeout_bootstrap={timeout_mode!r}; expected one of "
+                         f"{TIMEOUT_MODES}")
+    B, T = int(t.num_envs), int(t.unroll_length)
+    M, E = int(a.num_minibatches), int(a.num_epochs)
+    if B % M:
+        raise ValueError(f"train.num_envs={B} must be divisible by agent.num_minibatches={M} "
+                         "(minibatches split the envs)")
+    cost_names = tuple(env.cost_names)
+    m = len(cost_names)
+    spec = dict(env.observation_spec)
+    networks = nets_lib.make_networks(spec, env.action_size, m, a.network)
+    optimizer = make_optimizer(a)
+    kappa = per_cost(_cfg_get(a, "kappa", None), float(_cfg_get(a, "default_kappa", 1.0)),
+                     cost_names)
+    cost_limit = per_cost(_cfg_get(a, "cost_limit", None),
+                          float(_cfg_get(a, "default_cost_limit", 0.0)), cost_names)
+    if algo == "ppo":
+        kappa = np.zeros_like(kappa)
+    gamma, lam = float(a.gamma), float(a.gae_lambda)
+    gamma_c = float(_cfg_get(a, "cost_gamma", gamma))
+    lam_c = float(_cfg_get(a, "cost_gae_lambda", lam))
+    clip_eps = float(a.clip_eps)
+    value_clip = float(_cfg_get(a, "value_clip", 0.0))
+    ent_coef = float(a.entropy_coef)
+    vf_coef = float(_cfg_get(a, "value_coef", 1.0))
+    cvf_coef = float(_cfg_get(a, "cost_value_coef", 1.0))
+    adv_eps = float(_cfg_get(a, "adv_eps", 1e-8))
+    cost_std_min = float(_cfg_get(a, "cost_adv_std_min", 0.0))
+    lr_schedule = str(_cfg_get(a, "lr_schedule", "constant"))
+    desired_kl = float(_cfg_get(a, "desired_kl", 0.01))
+    lr_min, lr_max = float(_cfg_get(a, "lr_min", 1e-5)), float(_cfg_get(a, "lr_max", 1e-2))
+    lag_lr = float(_cfg_get(a, "lagrange_lr", 0.05))
+    lag_init = per_cost(_cfg_get(a, "lagrange_init", 0.0), 0.0, cost_names)
+    lag_max = float(_cfg_get(a, "lagrange_max", 100.0))
+    obs_clip = float(_cfg_get(a, "obs_clip", 5.0))
+    norm_keys = tuple(_cfg_get(a, "obs_norm_keys", ("proprio", "privileged")))
+    if not bool(_cfg_get(a, "normalize_obs", True)):
+        norm_keys = ()
+    norm_keys = tuple(k for k in norm_keys if k in spec and k not in LIDAR_KEYS)
+    env_params = env.default_params()
+    has_cur = hasattr(env, "init_curriculum")
+    kappa_j, limit_j = jnp.asarray(kappa), jnp.asarray(cost_limit)
+
+    def eff_params(p, cur):
+        if hasattr(env, "apply_curriculum"):
+            return env.apply_curriculum(p, cur)
+        return p
+
+    v_reset = jax.vmap(env.reset, in_axes=(None, 0))
+    v_step = jax.vmap(env.step, in_axes=(None, 0, 0))
+
+    def init_rollout(key, env_params_eff) -> RolloutState:
+        env_state = v_reset(env_params_eff, jax.random.split(key, B))
+        return RolloutState(env_state=env_state, carry=networks.init_carry((B,)),
+                            first=jnp.ones((B,), jnp.float32),
+                            ep_return=jnp.zeros((B,), jnp.float32),
+                            ep_cost=jnp.zeros((B, m), jnp.float32),
+                            ep_length=jnp.zeros((B,), jnp.float32))
+
+    def _init(key, env_params):
+        k_params, k_env, k_rng = jax.random.split(key, 3)
+        params = networks.init(k_params)
+        cur = env.init_curriculum() if has_cur else {}
+        state = TrainState(
+            params=params, opt_state=optimizer.init(params),
+            normalizer=norm_lib.init_normalizer(spec, norm_keys),
+            rollout=init_rollout(k_env, eff_params(env_params, cur)),
+            rng=k_rng, train_steps=jnp.zeros((), jnp.int32),
+            env_steps=jnp.zeros((), jnp.uint32),
+            lagrange=jnp.asarray(lag_init, jnp.float32), curriculum=cur)
+        return _strong(state)
+
+    init_jit = jax.jit(_init)
+
+    def init(key) -> TrainState:
+        return init_jit(key, env_params)
+
+    init_rollout_jit = jax.jit(lambda key, p, cur: init_rollout(key, eff_params(p, cur)))
+
+    def policy_out(params, normalizer, obs, carry, first):
+        obs_n = norm_lib.normalize(normalizer, obs, obs_clip)
+        return networks.apply_step(params, obs_n, carry, first)
+
+    # -- rollout ------------------------------------------------------------------
+    def rollout(params, normalizer, ro: RolloutState, pool, p_env, key):
+        def body(c, k):
+            env_state, carry, first, ep_ret, ep_cost, ep_len = c
+            out, carry_out = policy_out(params, normalizer, env_state.obs, carry, first)
+            noise = jax.random.normal(k, out["mean"].shape, out["mean"].dtype)
+            action = out["mean"] + jnp.exp(out["log_std"]) * noise
+            logp = nets_lib.gaussian_log_prob(out["mean"], out["log_std"], action)
+            nxt = v_step(p_env, env_state, action)
+            done = nxt.done.astype(jnp.float32)
+            trunc = nxt.truncated.astype(jnp.float32) * done
+            reward = nxt.reward.astype(jnp.float32)
+            cost = nxt.cost.astype(jnp.float32).reshape(B, m)
+            tr = {"obs": env_state.obs, "first": first, "action": action, "logp": logp,
+                  "value": out["value"], "cost_value": out["cost_value"], "reward": reward,
+                  "cost": cost, "done": done, "truncated": trunc,
+                  "metrics": {k_: v.astype(jnp.float32) for k_, v in nxt.metrics.items()}}
+            if timeout_mode == "final_value":
+                fv, _ = policy_out(params, normalizer, nxt.obs, carry_out,
+                                   jnp.zeros((B,), jnp.float32))
+                tr["next_value"] = fv["value"]
+                tr["next_cost_value"] = fv["cost_value"]
+            ep_ret = ep_ret + reward
+            ep_cost = ep_cost + cost
+            ep_len = ep_len + 1.0
+            tr["ep_return"], tr["ep_cost"], tr["ep_length"] = ep_ret, ep_cost, ep_len
+            keep = 1.0 - done
+            new_c = (reset_done_envs(done, nxt, pool), carry_out, done, ep_ret * keep,
+                     ep_cost * keep[:, None], ep_len * keep)
+            return new_c, tr
+
+        c0 = (ro.env_state, ro.carry, ro.first, ro.ep_return, ro.ep_cost, ro.ep_length)
+        c, traj = jax.lax.scan(body, c0, jax.random.split(key, T))
+        new_ro = RolloutState(env_state=c[0], carry=c[1], first=c[2], ep_return=c[3],
+                              ep_cost=c[4], ep_length=c[5])
+        if timeout_mode == "drop":
+            boot, _ = policy_out(params, normalizer, new_ro.env_state.obs, new_ro.carry,
+                                 new_ro.first)
+            traj["next_value"] = jnp.concatenate([traj["value"][1:], boot["value"][None]], 0)
+            traj["next_cost_value"] = jnp.concatenate(
+                [traj["cost_value"][1:], boot["cost_value"][None]], 0)
+        return new_ro, traj
+
+    # -- loss ---------------------------------------------------------------------
+    def loss_fn(params, normalizer, mb, stats, lagrange):
+        obs_n = norm_lib.normalize(normalizer, mb["obs"], obs_clip)
+        out, _ = networks.apply(params, obs_n, mb["carry0"], mb["first"])
+        logp = nets_lib.gaussian_log_prob(out["mean"], out["log_std"], mb["action"])
+        w = mb["weight"]
+        aux = {}
+        if algo == "p3o":
+            pi_loss, pa = losses.p3o_policy_loss(
+                logp, mb["logp"], mb["adv_r"], mb["adv_c"], stats["violation"],
+                stats["mu_c"], stats["sigma_c"], kappa_j, clip_eps, w, adv_eps)
+            aux["penalty"] = pa["penalty"]
+            aux["viol"] = pa["viol"]
+        else:
+            adv = mb["adv_r"]
+            if algo == "ppo_lag":
+                adv = losses.lagrangian_advantage(adv, mb["adv_c"], lagrange)
+            pi_loss, pa = losses.ppo_policy_loss(logp, mb["logp"], adv, clip_eps, w)
+        v_loss = losses.value_loss(out["value"], mb["value"], mb["ret_r"], value_clip, w)
+        c_loss = losses.value_loss(out["cost_value"], mb["cost_value"], mb["ret_c"], value_clip,
+                                   w, cost_axis=True)
+        entropy = nets_lib.gaussian_entropy(out["log_std"])
+        total = pi_loss + vf_coef * v_loss + cvf_coef * c_loss - ent_coef * entropy
+        aux.update({"loss/policy": pi_loss, "loss/value": v_loss, "loss/cost_value": c_loss,
+                    "loss/total": total, "train/entropy": entropy,
+                    "train/kl": losses.approx_kl(logp, mb["logp"], w),
+                    "train/clip_frac": losses.clip_fraction(pa["ratio"], clip_eps, w),
+                    "train/action_std": jnp.mean(jnp.exp(out["log_std"]))})
+        return total, aux
+
+    grad_fn = jax.grad(loss_fn, has_aux=True)
+
+    def sgd_step(carry, mb):
+        params, opt_state = carry[0], carry[1]
+        normalizer, stats, lagrange = carry[2], carry[3], carry[4]
+        grads, aux = grad_fn(params, normalizer, mb, stats, lagrange)
+        if lr_schedule == "adaptive":
+            lr = opt_state.hyperparams["learning_rate"]
+            kl = aux["train/kl"]
+            lr = jnp.where(kl > 2.0 * desired_kl, jnp.maximum(lr / 1.5, lr_min),
+                           jnp.where(kl < 0.5 * desired_kl, jnp.minimum(lr * 1.5, lr_max), lr))
+            opt_state = opt_state._replace(
+                hyperparams={**opt_state.hyperparams, "learning_rate": lr.astype(jnp.float32)})
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        params = optax.apply_updates(params, updates)
+        aux["train/grad_norm"] = jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(grads)))
+        return (params, opt_state) + tuple(carry[2:]), aux
+
+    # -- full training step -------------------------------------------------------
+    traces = [0]
+
+    def _train_step(state: TrainState, env_params):
+        traces[0] += 1
+        rng, k_pool, k_roll, k_perm = jax.random.split(state.rng, 4)
+        p_env = eff_params(env_params, state.curriculum)
+        pool = v_reset(p_env, jax.random.split(k_pool, B))
+        ro0 = state.rollout
+        new_ro, traj = rollout(state.params, state.normalizer, ro0, pool, p_env, k_roll)
+
+        done, trunc = traj["done"], traj["truncated"]
+        drop = timeout_mode == "drop"
+        adv_r, ret_r = losses.gae(traj["reward"], traj["value"], traj["next_value"], done, trunc,
+                                  gamma, lam, drop_truncated=drop)
+        adv_c, ret_c = losses.gae(traj["cost"], traj["cost_value"], traj["next_cost_value"],
+                                  done, trunc, gamma_c, lam_c, drop_truncated=drop)
+        weight = (1.0 - trunc) if drop else jnp.ones_like(done)
+        adv_r_n, mu_r, sigma_r = losses.normalize_advantages(adv_r, weight, eps=adv_eps)
+        adv_c_n, mu_c, sigma_c = losses.normalize_advantages(adv_c, weight, cost_axis=True,
+                                                             eps=adv_eps, std_min=cost_std_min)
+        violation = losses.constraint_violation(traj["cost"], limit_j, gamma_c)
+        lagrange = state.lagrange
+        if algo == "ppo_lag":
+            lagrange = losses.lagrange_update(lagrange, violation, lag_lr, lag_max)
+        stats = {"violation": violation, "mu_c": mu_c, "sigma_c": sigma_c}
+
+        data = {"obs": traj["obs"], "first": traj["first"], "action": traj["action"],
+                "logp": traj["logp"], "value": traj["value"], "cost_value": traj["cost_value"],
+                "adv_r": adv_r_n, "adv_c": adv_c_n, "ret_r": ret_r, "ret_c": ret_c,
+                "weight": weight}
+        carry0 = ro0.carry
+        b = B // M
+
+        # One flat scan over epochs x minibatches; each row of ``idx`` holds the env
+        # indices of one minibatch (a fresh permutation of the envs per epoch).
+        idx = jax.vmap(lambda k: jax.random.permutation(k, B))(jax.random.split(k_perm, E))
+        idx = idx.reshape(E * M, b)
+
+        def minibatch(c, rows):
+            mb = jax.tree.map(lambda x: jnp.take(x, rows, axis=1), data)
+            mb["carry0"] = jax.tree.map(lambda x: jnp.take(x, rows, axis=0), carry0)
+            return sgd_step(c, mb)
+
+        c0 = (state.params, state.opt_state, state.normalizer, stats, lagrange)
+        c, aux = jax.lax.scan(minibatch, c0, idx)
+        params, opt_state = c[0], c[1]
+
+        normalizer = norm_lib.update_normalizer(
+            state.normalizer, {k: traj["obs"][k] for k in state.normalizer})
+
+        # -- metrics ---------------------------------------------------------------
+        metrics = {}
+        for k, v in aux.items():
+            if k in ("penalty", "viol"):
+                continue
+            metrics[k] = jnp.mean(v)
+        metrics["train/learning_rate"] = opt_state.hyperparams["learning_rate"]
+        metrics["rollout/reward"] = jnp.mean(traj["reward"])
+        metrics["rollout/value"] = jnp.mean(traj["value"])
+        metrics["rollout/adv_std"] = sigma_r
+        n_ep = jnp.sum(done)
+        metrics["episode/count"] = n_ep
+        nan = jnp.float32(jnp.nan)
+
+        def ep_mean(x):
+            return jnp.where(n_ep > 0, jnp.sum(x * done) / jnp.maximum(n_ep, 1.0), nan)
+
+        metrics["episode/return"] = ep_mean(traj["ep_return"])
+        metrics["episode/length"] = ep_mean(traj["ep_length"])
+        metrics["episode/timeout_frac"] = ep_mean(trunc)
+        for j, name in enumerate(cost_names):
+            metrics[f"rollout/cost/{name}"] = jnp.mean(traj["cost"][..., j])
+            metrics[f"episode/cost/{name}"] = ep_mean(traj["ep_cost"][..., j])
+            metrics[f"constraint/violation/{name}"] = violation[j]
+            metrics[f"constraint/cost_adv_mean/{name}"] = mu_c[j]
+            metrics[f"constraint/cost_adv_std/{name}"] = sigma_c[j]
+            if algo == "p3o":
+                metrics[f"p3o/penalty/{name}"] = jnp.mean(aux["penalty"][..., j])
+                metrics[f"p3o/viol_term/{name}"] = jnp.mean(aux["viol"][..., j])
+                metrics[f"p3o/active_frac/{name}"] = jnp.mean(
+                    (aux["viol"][..., j] > 0).astype(jnp.float32) * (kappa_j[j] > 0))
+            if algo == "ppo_lag":
+                metrics[f"lagrange/{name}"] = lagrange[j]
+        for k, v in traj["metrics"].items():
+            metrics[f"env/{k}"] = jnp.mean(v)
+            metrics[f"episode_end/{k}"] = ep_mean(v)
+
+        curriculum = state.curriculum
+        if hasattr(env, "update_curriculum"):
+            curriculum = env.update_curriculum(curriculum, metrics)
+
+        new_state = TrainState(
+            params=params, opt_state=opt_state, normalizer=normalizer, rollout=new_ro, rng=rng,
+            train_steps=state.train_steps + 1,
+            env_steps=state.env_steps + jnp.uint32(B * T), lagrange=lagrange,
+            curriculum=curriculum)
+        return _strong(new_state), metrics
+
+    jitted = jax.jit(_train_step, donate_argnums=(0,))
+
+    def train_step(state: TrainState):
+        return jitted(state, env_params)
+
+    train_step.jitted = jitted
+    train_step.trace_count = lambda: traces[0]
+
+    def init_rollout_fn(key, curriculum=None):
+        cur = curriculum if curriculum is not None else (env.init_curriculum() if has_cur else {})
+        return init_rollout_jit(key, env_params, cur)
+
+    return Learner(env=env, cfg=cfg, networks=networks, optimizer=optimizer,
+                   env_params=env_params, cost_names=cost_names, kappa=kappa,
+                   cost_limit=cost_limit, init=init, train_step=train_step,
+                   init_rollout=init_rollout_fn)
+
+
+def make_train_step(env, cfg):
+    """``(init_fn(key) -> TrainState, train_step(TrainState) -> (TrainState, metrics))``."""
+    learner = make_learner(env, cfg)
+    return learner.init, learner.train_step
+
+
+def make_policy_fn(networks: nets_lib.Networks, obs_clip: float = 5.0):
+    """Deterministic policy ``policy(params, carry, obs) -> (action, carry)``.
+
+    ``params = {"params": network params, "normalizer": normalizer state}``; ``obs`` is a
+    single observation dict (or batched, with a carry of matching leading dims). Pass
+    ``networks.init_carry()`` at every episode start. Pure and jittable.
+    """
+
+    def policy(params, carry, obs):
+        obs_n = norm_lib.normalize(params["normalizer"], obs, obs_clip)
+        batch = jnp.shape(obs["proprio"])[:-2]
+        out, carry = networks.apply_step(params["params"], obs_n, carry,
+                                         jnp.zeros(batch, jnp.float32))
+        return out["mean"], carry
+
+    return policy

@@ -1,0 +1,280 @@
+"""Actor-critic networks for LiDAR + proprioception (Flax linen).
+
+Architecture (paper, "Network Inputs and Architecture"):
+
+* **Perception trunk** (only when the observation spec has ``"lidar"``):
+  a PointNet-style encoder applied per frame -- a shared MLP over the points,
+  then masked max- and mean-pooling over the valid points (``"lidar_mask"``;
+  a frame without valid points pools to zeros), then a dense layer to a
+  ``lidar_embed``-d (64) embedding -- followed by a GRU (``gru_size``, ~128)
+  that runs across env steps. The GRU carry is reset to zeros at every step
+  whose ``first`` flag is set (the first observation of an episode).
+* **Actor**: ``concat(GRU output, flattened proprio history)`` -> MLP -> mean of
+  a diagonal Gaussian over the action dims; a learned, state-independent
+  ``log_std`` parameter.
+* **Critics**: ``concat(GRU output, flattened proprio history, privileged)``
+  feeds two separate MLP trunks: a reward trunk with one output and a cost trunk
+  with one output head per cost (the cost heads share the cost trunk). The
+  perception trunk is shared by actor and critics; with
+  ``value_grad_to_perception=False`` the critic sees it through
+  ``stop_gradient`` (trained by the policy loss only).
+
+Without ``"lidar"`` in the spec there is no encoder and no GRU, and the carry is
+an empty dict. All modules work on time-major sequences ``[T, *batch, ...]``;
+the single-step use is ``T = 1``. Inputs are expected to be already normalized
+(see :mod:`shc.agents.normalizer`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, Mapping, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ACTIVATIONS = {"elu": nn.elu, "relu": nn.relu, "tanh": nn.tanh, "silu": nn.silu,
+               "gelu": nn.gelu}
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+def _act(name: str) -> Callable:
+    if name not in ACTIVATIONS:
+        raise ValueError(f"unknown activation {name!r}; choose one of {sorted(ACTIVATIONS)}")
+    return ACTIVATIONS[name]
+
+
+class MLP(nn.Module):
+    hidden: Sequence[int]
+    out: int
+    activation: str = "elu"
+    out_scale: float = 1.0
+
+    @nn.compact
+    def __call__(self, x):
+        act = _act(self.activation)
+        for i, w in enumerate(self.hidden):
+            x = act(nn.Dense(w, name=f"hidden_{i}")(x))
+        init = nn.initializers.variance_scaling(self.out_scale ** 2, "fan_in", "truncated_normal")
+        return nn.Dense(self.out, kernel_init=init, name="out")(x)
+
+
+class PointEncoder(nn.Module):
+    """Per-frame PointNet: points f32 [..., N, 3], mask [..., N] -> f32 [..., embed]."""
+    hidden: Sequence[int]
+    embed: int
+    activation: str = "elu"
+
+    @nn.compact
+    def __call__(self, points, mask):
+        act = _act(self.activation)
+        h = points.astype(jnp.float32)
+        for i, w in enumerate(self.hidden):
+            h = act(nn.Dense(w, name=f"point_{i}")(h))
+        m = mask.astype(bool)[..., None]
+        valid = jnp.any(m, axis=-2)
+        hmax = jnp.max(jnp.where(m, h, -jnp.inf), axis=-2)
+        hmax = jnp.where(valid, hmax, 0.0)
+        count = jnp.sum(m.astype(jnp.float32), axis=-2)
+        hmean = jnp.sum(jnp.where(m, h, 0.0), axis=-2) / jnp.maximum(count, 1.0)
+        z = jnp.concatenate([hmax, hmean], axis=-1)
+        return act(nn.Dense(self.embed, name="embed")(z))
+
+
+def reset_carry(carry, first):
+    """Zero the carry where ``first`` is set.
+
+    Args:
+      carry: pytree of f32 [*batch, G] leaves.
+      first: [*batch] 0/1 (bool or float), 1 where the step starts a new episode.
+    """
+    f = jnp.asarray(first).astype(bool)
+    return jax.tree.map(lambda c: jnp.where(f[..., None], jnp.zeros_like(c), c), carry)
+
+
+class ResetGRU(nn.Module):
+    """One GRU step with episode-start reset: (carry [*b, G], (x [*b, E], first [*b]))."""
+    features: int
+
+    @nn.compact
+    def __call__(self, carry, inputs):
+        x, first = inputs
+        carry = reset_carry(carry, first)
+        carry, y = nn.GRUCell(self.features, name="cell")(carry, x)
+        return carry, y
+
+
+class ActorCritic(nn.Module):
+    action_size: int
+    num_costs: int
+    has_lidar: bool
+    has_privileged: bool
+    point_hidden: Sequence[int] = (64, 128)
+    lidar_embed: int = 64
+    gru_size: int = 128
+    actor_hidden: Sequence[int] = (512, 256, 128)
+    critic_hidden: Sequence[int] = (512, 256, 128)
+    activation: str = "elu"
+    init_log_std: float = 0.0
+    value_grad_to_perception: bool = True
+    remat_encoder: bool = False
+
+    @nn.compact
+    def __call__(self, obs: Mapping[str, jax.Array], carry, first):
+        """Run a time-major sequence.
+
+        Args:
+          obs: normalized observations, each f32 [T, *batch, *shape].
+          carry: {"gru": f32 [*batch, gru_size]} (or {} without LiDAR), the carry
+            before the first step of the sequence.
+          first: [T, *batch] 0/1, episode-start flags (the carry is zeroed before
+            a step whose flag is set).
+        Returns:
+          (out, carry): out has "mean" f32 [T, *batch, A], "log_std" f32 [A],
+          "value" f32 [T, *batch], "cost_value" f32 [T, *batch, m]; carry is the
+          carry after the last step.
+        """
+        lead = jnp.shape(first)
+        proprio = obs["proprio"].astype(jnp.float32)
+        proprio = proprio.reshape(lead + (-1,))
+        feats = [proprio]
+        new_carry = {}
+        if self.has_lidar:
+            enc_cls = nn.remat(PointEncoder) if self.remat_encoder else PointEncoder
+            pts = obs["lidar"]
+            mask = obs.get("lidar_mask", jnp.ones(pts.shape[:-1], bool))
+            emb = enc_cls(tuple(self.point_hidden), self.lidar_embed, self.activation,
+                          name="point_encoder")(pts, mask)
+            first = jnp.asarray(first)
+            if lead[0] == 1:
+                # Single step (rollout, deployment): no scan; same parameter tree.
+                c, h = ResetGRU(self.gru_size, name="gru")(carry["gru"], (emb[0], first[0]))
+                h = h[None]
+            else:
+                scan = nn.scan(ResetGRU, variable_broadcast="params",
+                               split_rngs={"params": False}, in_axes=0, out_axes=0)
+                c, h = scan(self.gru_size, name="gru")(carry["gru"], (emb, first))
+            new_carry = {"gru": c}
+            perception = h
+        else:
+            perception = None
+
+        actor_in = jnp.concatenate(([perception] if perception is not None else []) + feats, -1)
+        mean = MLP(tuple(self.actor_hidden), self.action_size, self.activation, out_scale=0.01,
+                   name="actor")(actor_in)
+        log_std = self.param("log_std", nn.initializers.constant(self.init_log_std),
+                             (self.action_size,))
+        log_std = jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
+
+        critic_feats = list(feats)
+        if perception is not None:
+            p = perception if self.value_grad_to_perception else jax.lax.stop_gradient(perception)
+            critic_feats = [p] + critic_feats
+        if self.has_privileged:
+            critic_feats.append(obs["privileged"].astype(jnp.float32).reshape(lead + (-1,)))
+        critic_in = jnp.concatenate(critic_feats, -1)
+        value = MLP(tuple(self.critic_hidden), 1, self.activation, name="reward_critic")(critic_in)
+        cost_value = MLP(tuple(self.critic_hidden), max(self.num_costs, 1), self.activation,
+                         name="cost_critic")(critic_in)[..., : self.num_costs]
+        out = {"mean": mean, "log_std": log_std, "value": value[..., 0], "cost_value": cost_value}
+        return out, new_carry
+
+
+# ----------------------------------------------------------------------------------
+# Gaussian policy helpers
+
+
+def gaussian_log_prob(mean: jax.Array, log_std: jax.Array, x: jax.Array) -> jax.Array:
+    """Log density of a diagonal Gaussian; mean, x f32 [..., A], log_std f32 [A] -> [...]."""
+    z = (x - mean) * jnp.exp(-log_std)
+    return jnp.sum(-0.5 * z ** 2 - log_std - 0.5 * np.log(2 * np.pi), axis=-1)
+
+
+def gaussian_entropy(log_std: jax.Array) -> jax.Array:
+    """Entropy of a diagonal Gaussian with log-std f32 [A] -> f32 []."""
+    return jnp.sum(log_std + 0.5 * (1.0 + np.log(2 * np.pi)))
+
+
+def gaussian_kl(mean_old, log_std_old, mean_new, log_std_new) -> jax.Array:
+    """KL(old || new) of diagonal Gaussians, summed over the action dim -> [...]."""
+    var_old = jnp.exp(2 * log_std_old)
+    var_new = jnp.exp(2 * log_std_new)
+    kl = log_std_new - log_std_old + (var_old + (mean_old - mean_new) ** 2) / (2 * var_new) - 0.5
+    return jnp.sum(kl, axis=-1)
+
+
+# ----------------------------------------------------------------------------------
+# Factory
+
+
+@dataclasses.dataclass(frozen=True)
+class Networks:
+    """Static description + pure functions of the actor-critic (not a pytree)."""
+    module: ActorCritic
+    observation_spec: Mapping[str, Any]
+    action_size: int
+    num_costs: int
+
+    @property
+    def has_lidar(self) -> bool:
+        return self.module.has_lidar
+
+    def init_carry(self, batch_shape: tuple = ()) -> dict:
+        """Zero carry with leading dims ``batch_shape`` ({} without LiDAR)."""
+        if not self.has_lidar:
+            return {}
+        return {"gru": jnp.zeros(tuple(batch_shape) + (self.module.gru_size,), jnp.float32)}
+
+    def dummy_obs(self, lead: tuple = (1, 1)) -> dict:
+        return {k: jnp.zeros(tuple(lead) + tuple(shape), dtype)
+                for k, (shape, dtype) in self.observation_spec.items()}
+
+    def init(self, key: jax.Array):
+        """Initial parameters (a pytree of arrays)."""
+        obs = self.dummy_obs((2, 1))
+        return self.module.init(key, obs, self.init_carry((1,)), jnp.ones((2, 1)))["params"]
+
+    def apply(self, params, obs, carry, first):
+        """Sequence form, see :meth:`ActorCritic.__call__`."""
+        return self.module.apply({"params": params}, obs, carry, first)
+
+    def apply_step(self, params, obs, carry, first):
+        """One step: obs leaves [*batch, *shape], carry [*batch, G], first [*batch].
+
+        Returns (out, carry) with out leaves of shape [*batch, ...] (log_std [A]).
+        """
+        obs_t = jax.tree.map(lambda x: x[None], dict(obs))
+        out, carry = self.apply(params, obs_t, carry, jnp.asarray(first)[None])
+        out = {k: (v if k == "log_std" else v[0]) for k, v in out.items()}
+        return out, carry
+
+
+def make_networks(observation_spec: Mapping[str, Any], action_size: int, num_costs: int,
+                  cfg: Mapping[str, Any]) -> Networks:
+    """Build the actor-critic from an observation spec and ``config.agent.network``.
+
+    The LiDAR branch exists iff ``"lidar"`` is in ``observation_spec``; the critics
+    read ``"privileged"`` iff it is present. ``"proprio"`` is required.
+    """
+    if "proprio" not in observation_spec:
+        raise ValueError(f"observation_spec needs a 'proprio' entry, got {list(observation_spec)}")
+    spec = {k: (tuple(int(d) for d in s), jnp.dtype(t)) for k, (s, t) in observation_spec.items()}
+    g = (lambda k, d: cfg.get(k, d)) if hasattr(cfg, "get") else (lambda k, d: d)
+    module = ActorCritic(
+        action_size=int(action_size), num_costs=int(num_costs),
+        has_lidar="lidar" in spec, has_privileged="privileged" in spec,
+        point_hidden=tuple(g("point_hidden", (64, 128))),
+        lidar_embed=int(g("lidar_embed", 64)),
+        gru_size=int(g("gru_size", 128)),
+        actor_hidden=tuple(g("actor_hidden", (512, 256, 128))),
+        critic_hidden=tuple(g("critic_hidden", (512, 256, 128))),
+        activation=str(g("activation", "elu")),
+        init_log_std=float(g("init_log_std", 0.0)),
+        value_grad_to_perception=bool(g("value_grad_to_perception", True)),
+        remat_encoder=bool(g("remat_encoder", False)),
+    )
+    return Networks(module=module, observation_spec=spec, action_size=int(action_size),
+                    num_costs=int(num_costs))

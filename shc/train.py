@@ -1,0 +1,231 @@
+"""Training CLI: a thin host loop around the jitted training step.
+
+    python -m shc.train --config configs/g1.py[:variant] --workdir runs/NAME \
+        [--config.train.num_envs=2048 --config.agent.kappa.cbf=2.0 ...]
+
+* ``--config.env.kind``: ``"g1"`` (``shc.envs.nav.NavEnv``, imported lazily) or
+  ``"toy"`` (``shc.envs.toy.ToyEnv``).
+* The workdir gets ``config.json`` (the config of the latest launch),
+  ``checkpoints/<step>/`` (Orbax, the last ``train.keep_checkpoints``), ``tb/``
+  (TensorBoard event files) and, at the end, ``policy/`` (inference export, see
+  ``shc.agents.load_policy``).
+* Launching again with the same workdir resumes from the latest checkpoint and
+  continues exactly (same rng, env states, optimizer state, ...: N steps in one run
+  equal k steps + resume + N-k steps, bit for bit on CPU). With
+  ``train.checkpoint_env_state=False`` the checkpoints leave the env states out and
+  the envs are reset on resume (deterministically, from the stored rng).
+  ``train.num_train_steps`` may be raised on resume to train longer.
+* Checkpoints every ``train.checkpoint_every_minutes`` and at the end; SIGTERM /
+  SIGINT finish the current step, write a checkpoint and exit.
+* ``train.eval_hook = "module:factory"``: ``factory(env, cfg, learner)`` returns
+  ``hook(state, step) -> dict[str, float]``, called every ``train.eval_every`` steps
+  (results go to TensorBoard under ``eval/``). Empty: no evaluation.
+"""
+
+from __future__ import annotations
+
+import datetime
+import importlib
+import json
+import math
+import os
+import signal
+import time
+from typing import Any, Callable
+
+import jax
+
+
+def make_env(env_cfg):
+    """Instantiate the env named by ``env_cfg.kind`` ("g1" or "toy")."""
+    kind = env_cfg.get("kind", "g1") if hasattr(env_cfg, "get") else "g1"
+    if kind == "toy":
+        from shc.envs.toy import ToyEnv
+
+        return ToyEnv(env_cfg)
+    if kind == "g1":
+        from shc.envs.nav import NavEnv  # lazy: MuJoCo / the G1 model only when needed
+
+        return NavEnv(env_cfg)
+    raise ValueError(f"unknown env.kind {kind!r}; expected 'g1' or 'toy'")
+
+
+def make_eval_hook(cfg, env, learner) -> Callable[[Any, int], dict] | None:
+    """The evaluation hook named by ``train.eval_hook`` ("module:factory"), or None."""
+    spec = str(cfg.train.get("eval_hook", "") or "")
+    if not spec:
+        return None
+    if ":" not in spec:
+        raise ValueError(f"train.eval_hook={spec!r} must look like 'package.module:factory'")
+    mod, fn = spec.split(":", 1)
+    return getattr(importlib.import_module(mod), fn)(env, cfg, learner)
+
+
+def _fmt_time(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "?"
+    return str(datetime.timedelta(seconds=int(max(seconds, 0))))
+
+
+def _progress_line(step, total, env_steps, sps, eta, m, cost_names) -> str:
+    def g(key):
+        v = m.get(key)
+        return float("nan") if v is None else float(v)
+
+    parts = [f"step {step}/{total}", f"env steps {env_steps:,}", f"{sps:,.0f} steps/s",
+             f"ETA {_fmt_time(eta)}", f"reward {g('rollout/reward'):.4f}",
+             f"ep.return {g('episode/return'):.3f}"]
+    costs = " ".join(f"{n} {g('rollout/cost/' + n):.4f}" for n in cost_names)
+    if costs:
+        parts.append("cost " + costs)
+    if "episode_end/success" in m:
+        parts.append(f"success {g('episode_end/success'):.2f}")
+    return " | ".join(parts)
+
+
+class _StopFlag:
+    """SIGTERM / SIGINT handler: ask the loop to checkpoint and stop."""
+
+    def __init__(self):
+        self.signum = None
+        self._old = {}
+
+    def __enter__(self):
+        if threading_is_main():
+            for s in (signal.SIGTERM, signal.SIGINT):
+                self._old[s] = signal.signal(s, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        del frame
+        self.signum = signum
+        # A second signal falls back to the previous behaviour (e.g. KeyboardInterrupt).
+        signal.signal(signum, self._old.get(signum, signal.SIG_DFL))
+
+    def __exit__(self, *exc):
+        for s, h in self._old.items():
+            signal.signal(s, h)
+        return False
+
+
+def threading_is_main() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
+def train(cfg, workdir: str, log: Callable[[str], None] = print):
+    """Run (or resume) training in ``workdir``; returns the final TrainState."""
+    from shc.agents import checkpoint as ckpt_lib
+    from shc.agents.learner import make_learner
+
+    t = cfg.train
+    workdir = os.path.abspath(workdir)
+    os.makedirs(workdir, exist_ok=True)
+    ckpt_lib._atomic_write(os.path.join(workdir, "config.json"),
+                           json.dumps(ckpt_lib.config_to_dict(cfg), indent=2).encode())
+    env = make_env(cfg.env)
+    learner = make_learner(env, cfg)
+    B, T = int(t.num_envs), int(t.unroll_length)
+    ckpt = ckpt_lib.Checkpointer(os.path.join(workdir, "checkpoints"),
+                                 max_to_keep=int(t.keep_checkpoints),
+                                 include_env_state=bool(t.checkpoint_env_state))
+    key = jax.random.PRNGKey(int(t.seed))
+    if ckpt.latest_step() is not None:
+        template = jax.eval_shape(learner.init, key)
+        state = ckpt.restore(template, cfg, learner.spec)
+        if state.rollout is None:
+            k = jax.random.fold_in(state.rng, 0x5E5E7)  # does not advance state.rng
+            state = state.replace(rollout=learner.init_rollout(k, state.curriculum))
+            log(f"resumed from step {int(state.train_steps)} (envs re-reset: the checkpoint "
+                "has no env state)")
+        else:
+            log(f"resumed from step {int(state.train_steps)}")
+    else:
+        state = learner.init(key)
+        log(f"initialized {cfg.get('variant', '')} run: {B} envs x {T} steps, "
+            f"algo {cfg.agent.algo}, costs {learner.cost_names}")
+
+    from tensorboardX import SummaryWriter
+
+    writer = SummaryWriter(os.path.join(workdir, "tb"))
+    eval_hook = make_eval_hook(cfg, env, learner)
+    total = int(t.num_train_steps)
+    step = int(state.train_steps)
+    start_step = step
+    log_every = max(int(t.log_every), 1)
+    eval_every = int(t.get("eval_every", 0))
+    ckpt_every_s = float(t.checkpoint_every_minutes) * 60.0
+    last_ckpt_t = time.time()
+    last_saved = step if ckpt.latest_step() == step else None
+    win_t, win_step = time.time(), step
+    t_start = time.time()
+    with _StopFlag() as stop:
+        while step < total and stop.signum is None:
+            state, metrics = learner.train_step(state)
+            step += 1
+            if step == start_step + 1:
+                jax.block_until_ready(metrics)
+                log(f"first step (incl. compile) took {time.time() - t_start:.1f}s")
+                win_t, win_step = time.time(), step
+            if step % log_every == 0 or step == total:
+                m = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                now = time.time()
+                dt = max(now - win_t, 1e-9)
+                sps = (step - win_step) * B * T / dt if step > win_step else float("nan")
+                eta = (total - step) * dt / (step - win_step) if step > win_step else float("nan")
+                win_t, win_step = now, step
+                log(_progress_line(step, total, step * B * T, sps, eta, m, learner.cost_names))
+                for k, v in m.items():
+                    if math.isfinite(v):
+                        writer.add_scalar(k, v, step)
+                if math.isfinite(sps):
+                    writer.add_scalar("perf/env_steps_per_s", sps, step)
+                writer.add_scalar("perf/env_steps", step * B * T, step)
+                writer.flush()
+            if eval_hook is not None and eval_every > 0 and step % eval_every == 0:
+                for k, v in (eval_hook(state, step) or {}).items():
+                    writer.add_scalar(f"eval/{k}", float(v), step)
+                writer.flush()
+            if time.time() - last_ckpt_t >= ckpt_every_s:
+                ckpt.save(step, state, cfg, learner.spec)
+                last_ckpt_t, last_saved = time.time(), step
+                log(f"checkpoint at step {step}")
+        if stop.signum is not None:
+            log(f"received signal {stop.signum}: writing a checkpoint and stopping")
+        if last_saved != step:
+            ckpt.save(step, state, cfg, learner.spec)
+            log(f"checkpoint at step {step}")
+    if bool(t.get("export_policy", True)):
+        ckpt_lib.export_policy(os.path.join(workdir, "policy"), state.params, state.normalizer,
+                               cfg, learner.spec)
+    writer.close()
+    return state
+
+
+def main(argv):
+    del argv
+    from absl import flags, logging
+
+    logging.set_verbosity(logging.WARNING)  # orbax logs every file operation at INFO
+
+    cfg = flags.FLAGS.config
+    if not flags.FLAGS.workdir:
+        raise SystemExit("--workdir is required")
+    train(cfg, flags.FLAGS.workdir, log=lambda s: print(s, flush=True))
+
+
+def _define_flags():
+    from absl import flags
+    from ml_collections import config_flags
+
+    config_flags.DEFINE_config_file("config", None, "config file, e.g. configs/g1.py:toy")
+    flags.DEFINE_string("workdir", None, "run directory (checkpoints, TensorBoard, config)")
+    flags.mark_flags_as_required(["config", "workdir"])
+
+
+if __name__ == "__main__":
+    from absl import app
+
+    _define_flags()
+    app.run(main)

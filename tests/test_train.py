@@ -1,0 +1,352 @@
+"""Learner / checkpoint / CLI tests on the toy CMDP (CPU).
+
+The training step of the toy config is compiled once per session (module fixture)
+and shared by the compile, resume, checkpoint, policy and learning tests.
+"""
+
+import copy
+import glob
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from configs import g1 as g1_configs
+from shc.agents import CheckpointError, load_policy
+from shc.agents import checkpoint as ckpt_lib
+from shc.agents import learner as learner_lib
+from shc.agents import normalizer as norm_lib
+from shc.envs.toy import ToyEnv
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="module")
+def setup():
+    cfg = g1_configs.get_config("toy")
+    env = ToyEnv(cfg.env)
+    learner = learner_lib.make_learner(env, cfg)
+    return cfg, env, learner
+
+
+def _leaves_equal(a, b):
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    assert len(la) == len(lb)
+    for x, y in zip(la, lb):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_train_step_compiles_once_and_runs_twice(setup):
+    cfg, env, learner = setup
+    state = learner.init(jax.random.PRNGKey(0))
+    state, m1 = learner.train_step(state)
+    state, m2 = learner.train_step(state)
+    assert learner.train_step.trace_count() == 1
+    if hasattr(learner.train_step.jitted, "_cache_size"):  # private jax API, if present
+        assert learner.train_step.jitted._cache_size() == 1
+    assert int(state.train_steps) == 2
+    assert int(state.env_steps) == 2 * cfg.train.num_envs * cfg.train.unroll_length
+    m2 = jax.device_get(m2)
+    for k in ("rollout/reward", "rollout/cost/hazard", "rollout/cost/wall", "loss/policy",
+              "loss/value", "loss/cost_value", "train/kl", "train/entropy", "train/clip_frac",
+              "p3o/penalty/hazard", "p3o/active_frac/wall", "constraint/violation/hazard",
+              "env/success", "episode_end/success", "env/reward/progress"):
+        assert k in m2, k
+    for k, v in m2.items():
+        if not k.startswith(("episode", "episode_end")):
+            assert np.isfinite(v), k
+
+
+def test_exact_resume_bit_for_bit(setup, tmp_path):
+    cfg, env, learner = setup
+    key = jax.random.PRNGKey(7)
+    a = learner.init(key)
+    for _ in range(4):
+        a, _ = learner.train_step(a)
+    b = learner.init(key)
+    for _ in range(2):
+        b, _ = learner.train_step(b)
+    ckpt_lib.Checkpointer(str(tmp_path / "ck")).save(2, b, cfg, learner.spec)
+    del b
+    template = jax.eval_shape(learner.init, key)
+    c = ckpt_lib.Checkpointer(str(tmp_path / "ck")).restore(template, cfg, learner.spec)
+    assert int(c.train_steps) == 2
+    for _ in range(2):
+        c, _ = learner.train_step(c)
+    _leaves_equal(a, c)
+    assert learner.train_step.trace_count() == 1  # the restored state did not retrace
+
+
+def test_resume_without_env_state(setup, tmp_path):
+    cfg, env, learner = setup
+    s = learner.init(jax.random.PRNGKey(1))
+    s, _ = learner.train_step(s)
+    ck = ckpt_lib.Checkpointer(str(tmp_path / "ck"), include_env_state=False)
+    ck.save(1, s, cfg, learner.spec)
+    meta = ck.read_meta(1)
+    assert not meta["includes_env_state"]
+    assert not any(leaf["path"].startswith(".rollout") for leaf in meta["leaves"])
+    r = ck.restore(jax.eval_shape(learner.init, jax.random.PRNGKey(1)), cfg, learner.spec)
+    assert r.rollout is None
+    _leaves_equal(r.params, s.params)
+    r = r.replace(rollout=learner.init_rollout(jax.random.PRNGKey(5), r.curriculum))
+    r, m = learner.train_step(r)
+    assert np.isfinite(float(m["loss/total"]))
+    assert learner.train_step.trace_count() == 1
+
+
+@pytest.fixture(scope="module")
+def saved(setup, tmp_path_factory):
+    cfg, env, learner = setup
+    d = str(tmp_path_factory.mktemp("saved") / "ck")
+    s = learner.init(jax.random.PRNGKey(3))
+    s, _ = learner.train_step(s)
+    host = jax.device_get(s)
+    ckpt_lib.Checkpointer(d).save(1, s, cfg, learner.spec)
+    return d, host
+
+
+def _copy_ck(src, dst):
+    import shutil
+
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_mismatched_checkpoint_names_the_mismatch(setup, saved, tmp_path):
+    cfg, env, learner = setup
+    d, _ = saved
+    # different network size
+    cfg2 = copy.deepcopy(cfg)
+    cfg2.agent.network.gru_size = 8
+    l2 = learner_lib.make_learner(env, cfg2)
+    with pytest.raises(CheckpointError, match=r"agent\.network\.gru_size.*16.*8"):
+        ckpt_lib.Checkpointer(d).restore(jax.eval_shape(l2.init, jax.random.PRNGKey(0)), cfg2,
+                                         l2.spec)
+    # different algorithm
+    cfg3 = copy.deepcopy(cfg)
+    cfg3.agent.algo = "ppo_lag"
+    l3 = learner_lib.make_learner(env, cfg3)
+    with pytest.raises(CheckpointError, match=r"agent\.algo"):
+        ckpt_lib.Checkpointer(d).restore(jax.eval_shape(l3.init, jax.random.PRNGKey(0)), cfg3,
+                                         l3.spec)
+    # different observation spec (no LiDAR)
+    cfg4 = copy.deepcopy(cfg)
+    cfg4.env.lidar = False
+    env4 = ToyEnv(cfg4.env)
+    l4 = learner_lib.make_learner(env4, cfg4)
+    with pytest.raises(CheckpointError, match=r"spec\.observation_spec\.lidar"):
+        ckpt_lib.Checkpointer(d).restore(jax.eval_shape(l4.init, jax.random.PRNGKey(0)), cfg4,
+                                         l4.spec)
+    # a different number of envs matters only when env states are restored
+    cfg5 = copy.deepcopy(cfg)
+    cfg5.train.num_envs = 32
+    l5 = learner_lib.make_learner(env, cfg5)
+    with pytest.raises(CheckpointError, match=r"train\.num_envs"):
+        ckpt_lib.Checkpointer(d).restore(jax.eval_shape(l5.init, jax.random.PRNGKey(0)), cfg5,
+                                         l5.spec)
+    r = ckpt_lib.Checkpointer(d, include_env_state=False).restore(
+        jax.eval_shape(l5.init, jax.random.PRNGKey(0)), cfg5, l5.spec)
+    assert r.rollout is None
+    # harmless changes (learning rate, training length) are accepted
+    cfg6 = copy.deepcopy(cfg)
+    cfg6.agent.learning_rate = 1e-4
+    cfg6.train.num_train_steps = 10_000
+    ckpt_lib.Checkpointer(d).restore(jax.eval_shape(learner.init, jax.random.PRNGKey(0)), cfg6,
+                                     learner.spec)
+
+
+def test_corrupted_checkpoint_gives_clear_error(setup, saved, tmp_path):
+    cfg, env, learner = setup
+    d, _ = saved
+    template = jax.eval_shape(learner.init, jax.random.PRNGKey(0))
+    # corrupted array data
+    bad = _copy_ck(d, str(tmp_path / "bad_data"))
+    files = [f for f in glob.glob(os.path.join(bad, "1", "state", "**", "*"), recursive=True)
+             if os.path.isfile(f) and "/d/" in f]
+    assert files
+    for f in files:
+        size = os.path.getsize(f)
+        with open(f, "r+b") as fh:
+            fh.seek(size // 2)
+            fh.write(os.urandom(max(size // 4, 8)))
+    with pytest.raises(CheckpointError, match="corrupted"):
+        ckpt_lib.Checkpointer(bad).restore(template, cfg, learner.spec)
+    # truncated metadata
+    bad2 = _copy_ck(d, str(tmp_path / "bad_meta"))
+    meta_file = os.path.join(bad2, "1", "meta", "metadata")
+    with open(meta_file, "r+b") as fh:
+        fh.truncate(os.path.getsize(meta_file) // 2)
+    with pytest.raises(CheckpointError, match="corrupted"):
+        ckpt_lib.Checkpointer(bad2).restore(template, cfg, learner.spec)
+    # missing array files
+    bad3 = _copy_ck(d, str(tmp_path / "bad_missing"))
+    for f in glob.glob(os.path.join(bad3, "1", "state", "**", "d", "*"), recursive=True):
+        os.remove(f)
+    with pytest.raises(CheckpointError, match="corrupted"):
+        ckpt_lib.Checkpointer(bad3).restore(template, cfg, learner.spec)
+
+
+def test_load_policy_from_checkpoint_and_export(setup, saved, tmp_path):
+    cfg, env, learner = setup
+    d, host = saved
+    ckpt_lib.export_policy(str(tmp_path / "export"), host.params, host.normalizer, cfg,
+                           learner.spec)
+    size = sum(os.path.getsize(f) for f in glob.glob(str(tmp_path / "export" / "*")))
+    assert size < 1_000_000
+    obs = jax.tree.map(lambda x: x[0], host.rollout.env_state.obs)
+    outs = []
+    for src in (d, str(tmp_path / "export")):
+        policy, params, carry = load_policy(src)
+        step = jax.jit(policy)
+        a1, c1 = step(params, carry, obs)
+        a2, _ = step(params, c1, obs)
+        assert a1.shape == (env.action_size,)
+        assert c1["gru"].shape == carry["gru"].shape
+        outs.append((np.asarray(a1), np.asarray(a2)))
+    np.testing.assert_array_equal(outs[0][0], outs[1][0])
+    np.testing.assert_array_equal(outs[0][1], outs[1][1])
+    # the deterministic action is the network's mean on normalized observations
+    obs_n = norm_lib.normalize(host.normalizer, obs, cfg.agent.obs_clip)
+    out, _ = learner.networks.apply_step(host.params, obs_n, learner.networks.init_carry(()),
+                                         jnp.zeros(()))
+    np.testing.assert_allclose(outs[0][0], out["mean"], rtol=1e-5, atol=1e-6)
+    # batched use: vmap over envs
+    policy, params, carry = load_policy(str(tmp_path / "export"))
+    batch_obs = host.rollout.env_state.obs
+    n = batch_obs["proprio"].shape[0]
+    carries = jax.tree.map(lambda c: jnp.broadcast_to(c, (n,) + c.shape), carry)
+    acts, _ = jax.jit(jax.vmap(policy, in_axes=(None, 0, 0)))(params, carries, batch_obs)
+    np.testing.assert_allclose(acts[0], outs[0][0], rtol=1e-5, atol=1e-6)
+    with pytest.raises(CheckpointError):
+        load_policy(str(tmp_path))
+
+
+def test_p3o_learns_toy_cmdp(setup):
+    """Reward rises and the hazard constraint ends satisfied (d = 0, margin 0.05 per step;
+    plain PPO sits at ~0.38 on this task, see the slow test below)."""
+    cfg, env, learner = setup
+    state = learner.init(jax.random.PRNGKey(1))
+    hist = []
+    t0 = time.time()
+    for _ in range(70):
+        state, m = learner.train_step(state)
+        hist.append({k: float(v) for k, v in jax.device_get(m).items()
+                     if k.startswith(("rollout/", "episode_end/success"))})
+    print(f"learning: {(time.time() - t0) / 70:.3f} s per training step")
+    reward = np.array([h["rollout/reward"] for h in hist])
+    hazard = np.array([h["rollout/cost/hazard"] for h in hist])
+    wall = np.array([h["rollout/cost/wall"] for h in hist])
+    success = np.array([h["episode_end/success"] for h in hist])
+    limit = (1 - cfg.agent.cost_gamma) * cfg.agent.cost_limit.hazard  # per-step budget
+    assert reward[-10:].mean() > reward[:3].mean() + 0.5, reward
+    assert hazard[-10:].mean() < limit + 0.05, hazard
+    assert wall[-10:].mean() < 0.02, wall
+    assert np.nanmean(success[-10:]) > 0.9, success
+    assert learner.train_step.trace_count() == 1
+
+
+@pytest.mark.skipif(not os.environ.get("SHC_SLOW_TESTS"), reason="set SHC_SLOW_TESTS=1")
+def test_ppo_violates_the_constraint_on_toy(setup):
+    cfg, env, _ = setup
+    cfg = copy.deepcopy(cfg)
+    cfg.agent.algo = "ppo"
+    learner = learner_lib.make_learner(env, cfg)
+    state = learner.init(jax.random.PRNGKey(0))
+    hazard = []
+    for _ in range(50):
+        state, m = learner.train_step(state)
+        hazard.append(float(m["rollout/cost/hazard"]))
+    assert np.mean(hazard[-10:]) > 0.2
+
+
+def test_lidar_free_ppo_lag_drop_timeouts_with_curriculum():
+    """The other code paths in one small compile: no LiDAR (no GRU), PPO-Lagrangian,
+    Brax-style time-outs, env-owned curriculum state."""
+    cfg = g1_configs.get_config("toy")
+    cfg.env.lidar = False
+    cfg.env.curriculum = True
+    cfg.env.episode_length = 6
+    cfg.agent.algo = "ppo_lag"
+    cfg.agent.timeout_bootstrap = "drop"
+    cfg.agent.lr_schedule = "adaptive"
+    cfg.agent.lagrange_lr = 10.0
+    cfg.agent.num_epochs = 1
+    cfg.agent.num_minibatches = 2
+    cfg.train.num_envs = 8
+    cfg.train.unroll_length = 8
+    env = ToyEnv(cfg.env)
+    learner = learner_lib.make_learner(env, cfg)
+    state = learner.init(jax.random.PRNGKey(0))
+    assert state.rollout.carry == {}
+    assert set(state.curriculum) == {"level"}
+    for _ in range(2):
+        state, m = learner.train_step(state)
+    m = jax.device_get(m)
+    assert learner.train_step.trace_count() == 1
+    assert "lagrange/hazard" in m and m["lagrange/hazard"] >= 0.0
+    assert np.isfinite(m["loss/total"])
+    assert m["episode/timeout_frac"] > 0  # episodes of 6 steps time out within the unroll
+    lam = np.asarray(state.lagrange)
+    assert lam.shape == (2,) and np.all(lam >= 0)
+    # the curriculum hook rises with success
+    cur = env.update_curriculum(state.curriculum, {"episode_end/success": jnp.float32(1.0)})
+    assert float(cur["level"]) > float(state.curriculum["level"])
+
+
+# --------------------------------------------------------------------------------------
+# CLI
+
+
+def _cli(workdir, *extra):
+    return [sys.executable, "-m", "shc.train", "--config", os.path.join(REPO, "configs/g1.py:toy"),
+            "--workdir", workdir, "--config.train.num_envs=8", "--config.train.unroll_length=8",
+            "--config.train.log_every=1", *extra]
+
+
+def test_cli_runs_checkpoints_and_resumes(tmp_path):
+    wd = str(tmp_path / "run")
+    env = dict(os.environ, JAX_PLATFORMS="cpu",
+               JAX_COMPILATION_CACHE_DIR=str(tmp_path / "jax_cache"),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    r = subprocess.run(_cli(wd, "--config.train.num_train_steps=2"), cwd=REPO, env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "step 2/2" in r.stdout and "checkpoint at step 2" in r.stdout, r.stdout
+    assert os.path.isdir(os.path.join(wd, "checkpoints", "2"))
+    assert glob.glob(os.path.join(wd, "tb", "events.out.tfevents.*"))
+    assert os.path.exists(os.path.join(wd, "config.json"))
+    assert os.path.exists(os.path.join(wd, "policy", "policy.msgpack"))
+
+    # resume with a longer budget, then stop it with SIGTERM: it must checkpoint and exit
+    p = subprocess.Popen(_cli(wd, "--config.train.num_train_steps=100000"), cwd=REPO, env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+    deadline = time.time() + 300
+    try:
+        while time.time() < deadline:
+            line = p.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            if line.startswith("step 4/"):
+                p.send_signal(signal.SIGTERM)
+                break
+        rest, _ = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    out = "".join(lines) + rest
+    assert p.returncode == 0, out
+    assert "resumed from step 2" in out, out
+    assert "received signal" in out, out
+    steps = [int(n) for n in os.listdir(os.path.join(wd, "checkpoints")) if n.isdigit()]
+    assert max(steps) >= 4, (steps, out)
+    policy, params, carry = load_policy(wd)
+    assert callable(policy) and "gru" in carry
