@@ -104,9 +104,14 @@ def _train(**kw) -> ml_collections.ConfigDict:
 def _g1_env(costs, comfort: bool, shaping: bool) -> ml_collections.ConfigDict:
     from shc.envs import nav  # only the G1 variants need MuJoCo
 
+    from shc.lidar import sensor
+
     env = nav.default_config()
     with env.unlocked():
         env.kind = "g1"
+        # The actor sees the Mid-360 point cloud (4,000 rays per 20 ms step).
+        env.lidar = sensor.default_config()
+        env.lidar.enabled = True
         env.costs = tuple(costs)
         env.comfort_rewards = bool(comfort)
         env.reward_shaping = bool(shaping)
@@ -155,5 +160,6 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
             c.agent.num_minibatches = 2
             c.train = _train(num_envs=4, unroll_length=4, num_train_steps=3, log_every=1,
                              checkpoint_every_minutes=1.0)
+            c.env.lidar.n_rays = 128
     c.lock()
     return c

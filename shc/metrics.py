@@ -115,7 +115,7 @@ def approach_speed(d_obs, alive, dt, max_range=INTERACTION_RANGE):
     valid = _pairs(alive) & (d[1:] < max_range)
     n = jnp.sum(valid)
     mean = jnp.where(n > 0, jnp.sum(jnp.where(valid, rate, 0.0)) / jnp.maximum(n, 1), 0.0)
-    return mean, jnp.max(jnp.where(valid, rate, 0.0))
+    return mean, jnp.max(jnp.where(valid, rate, 0.0), initial=0.0)  # 0 for a 1-step trial
 
 
 def accel_rms(vel, alive, dt) -> jax.Array:

@@ -60,10 +60,12 @@ statistics are merged with the rollout's observations at the end of the step.
 as constants) and is not part of the TrainState or of checkpoints.
 
 Curriculum hooks (all optional, looked up on the env with ``hasattr``):
-``env.init_curriculum() -> pytree``; ``env.apply_curriculum(params, cur) ->
+``env.init_curriculum(num_envs) -> pytree``; ``env.apply_curriculum(params, cur) ->
 params`` (applied to the env params used for this step's resets and steps);
-``env.update_curriculum(cur, metrics) -> pytree`` (``metrics`` is this step's
-metrics dict, f32 scalars, inside jit). Without them ``state.curriculum = {}``.
+``env.curriculum_axes(params) -> in_axes`` (vmap axes of those params, e.g. a
+per-env difficulty; default ``None``: shared); ``env.update_curriculum(cur, done,
+env_metrics) -> pytree`` with this unroll's ``done`` [T, B] and per-step env
+metrics {name: [T, B]} (inside jit). Without them ``state.curriculum = {}``.
 """
 
 from __future__ import annotations
@@ -254,8 +256,14 @@ def make_learner(env, cfg) -> Learner:
             return env.apply_curriculum(p, cur)
         return p
 
-    v_reset = jax.vmap(env.reset, in_axes=(None, 0))
-    v_step = jax.vmap(env.step, in_axes=(None, 0, 0))
+    def _axes(p):
+        return env.curriculum_axes(p) if hasattr(env, "curriculum_axes") else None
+
+    def v_reset(p, keys):
+        return jax.vmap(env.reset, in_axes=(_axes(p), 0))(p, keys)
+
+    def v_step(p, s, a):
+        return jax.vmap(env.step, in_axes=(_axes(p), 0, 0))(p, s, a)
 
     def init_rollout(key, env_params_eff) -> RolloutState:
         env_state = v_reset(env_params_eff, jax.random.split(key, B))
@@ -268,7 +276,7 @@ def make_learner(env, cfg) -> Learner:
     def _init(key, env_params):
         k_params, k_env, k_rng = jax.random.split(key, 3)
         params = networks.init(k_params)
-        cur = env.init_curriculum() if has_cur else {}
+        cur = env.init_curriculum(B) if has_cur else {}
         state = TrainState(
             params=params, opt_state=optimizer.init(params),
             normalizer=norm_lib.init_normalizer(spec, norm_keys),
@@ -470,7 +478,9 @@ def make_learner(env, cfg) -> Learner:
 
         curriculum = state.curriculum
         if hasattr(env, "update_curriculum"):
-            curriculum = env.update_curriculum(curriculum, metrics)
+            curriculum = env.update_curriculum(curriculum, done, traj["metrics"])
+        if hasattr(env, "curriculum_metrics"):
+            metrics.update(env.curriculum_metrics(curriculum))
 
         new_state = TrainState(
             params=params, opt_state=opt_state, normalizer=normalizer, rollout=new_ro, rng=rng,
@@ -488,7 +498,7 @@ def make_learner(env, cfg) -> Learner:
     train_step.trace_count = lambda: traces[0]
 
     def init_rollout_fn(key, curriculum=None):
-        cur = curriculum if curriculum is not None else (env.init_curriculum() if has_cur else {})
+        cur = curriculum if curriculum is not None else (env.init_curriculum(B) if has_cur else {})
         return init_rollout_jit(key, env_params, cur)
 
     return Learner(env=env, cfg=cfg, networks=networks, optimizer=optimizer,

@@ -43,6 +43,7 @@ from mujoco.mjx._src import support as mjx_support
 from shc.envs import commands as cmd_lib
 from shc.envs import geometry, robot, rewards
 from shc.envs import obstacles as obs_lib
+from shc.envs import curriculum as curriculum_lib
 from shc.envs import scenarios
 
 KIND_BY_NAME = {v: k for k, v in obs_lib.KIND_NAMES.items()}
@@ -79,6 +80,7 @@ def default_config() -> ml_collections.ConfigDict:
     c.goal_radius = 0.5
     c.lidar = ml_collections.ConfigDict(dict(enabled=False))
     c.layout = scenarios.default_training_config()
+    c.curriculum = curriculum_lib.default_config()
     return c
 
 
@@ -265,6 +267,30 @@ class NavEnv:
         if self._lidar is not None:
             p = p.replace(lidar=self._lidar.default_params())
         return p
+
+    # ------------------------------------------------------------------ curriculum hooks
+    # (the learner's protocol; see shc.agents.learner and shc.envs.curriculum)
+    def init_curriculum(self, num_envs: int) -> curriculum_lib.CurriculumState:
+        return curriculum_lib.init(num_envs, self.cfg.curriculum)
+
+    def apply_curriculum(self, params: EnvParams, cur) -> EnvParams:
+        return curriculum_lib.apply(params, cur)
+
+    def curriculum_axes(self, params: EnvParams):
+        return curriculum_lib.params_axes(params)
+
+    def update_curriculum(self, cur, done, metrics):
+        """Per-env level update from this unroll's episode ends (``done`` [T, B])."""
+        failure = jnp.maximum(metrics["collision"], metrics["fall"])
+
+        def body(c, x):
+            return curriculum_lib.update(c, *x), None
+
+        cur, _ = jax.lax.scan(body, cur, (done, metrics["success"], failure))
+        return cur
+
+    def curriculum_metrics(self, cur):
+        return curriculum_lib.summary(cur)
 
     # ------------------------------------------------------------------ physics helpers
     def _sample_sys(self, params: EnvParams, key) -> SysParams:

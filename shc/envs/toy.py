@@ -39,7 +39,7 @@ Observations:
     edge, fraction of the episode elapsed).
 
 Optional curriculum hooks (used by the learner when present):
-``init_curriculum()``, ``update_curriculum(cur, metrics)`` and
+``init_curriculum(num_envs)``, ``update_curriculum(cur, done, metrics)`` and
 ``apply_curriculum(params, cur)``; with ``cfg.curriculum`` True the hazard radius
 grows from half to its full value as the success rate rises.
 """
@@ -194,12 +194,14 @@ class ToyEnv:
                         done=done, truncated=truncated, metrics=metrics)
 
     # -- curriculum hooks (only bound when cfg.curriculum) ---------------------------
-    def _init_curriculum(self):
+    def _init_curriculum(self, num_envs):
         return {"level": jnp.zeros((), jnp.float32)}
 
-    def _update_curriculum(self, cur, metrics):
-        rate = metrics.get("episode_end/success", jnp.zeros(()))
-        rate = jnp.where(jnp.isnan(rate), 0.0, rate)
+    def _update_curriculum(self, cur, done, metrics):
+        """One shared level: +0.1 when over half of this unroll's episodes succeed."""
+        n = jnp.sum(done)
+        rate = jnp.where(n > 0, jnp.sum(metrics.get("success", jnp.zeros_like(done)) * done)
+                         / jnp.maximum(n, 1.0), 0.0)
         level = jnp.clip(cur["level"] + jnp.where(rate > 0.5, 0.1, 0.0), 0.0, 1.0)
         return {"level": level}
 

@@ -1,0 +1,324 @@
+"""ONNX export and the C-MuJoCo sim2sim runner (shc.deploy), CPU only."""
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+pytest.importorskip("onnx")
+pytest.importorskip("onnxruntime")
+
+from shc.agents import checkpoint as ckpt_lib  # noqa: E402
+from shc.agents import networks as nets_lib  # noqa: E402
+from shc.agents import normalizer as norm_lib  # noqa: E402
+from shc.deploy import meta_path, onnx_export  # noqa: E402
+from shc.deploy.policy import OnnxPolicy, PolicyInputError  # noqa: E402
+
+N_RAYS = 1024
+G1_NET = dict(point_hidden=(16, 16), lidar_embed=16, gru_size=16, actor_hidden=(32, 32),
+              critic_hidden=(32,), activation="elu")
+
+
+def _g1_spec(n_rays=N_RAYS):
+    return {"proprio": ((10, 129), jnp.float32), "lidar": ((n_rays, 3), jnp.float32),
+            "lidar_mask": ((n_rays,), jnp.bool_), "privileged": ((84,), jnp.float32)}
+
+
+def _write_export(directory, spec, action_size, net, env_cfg, cost_names, *, seed=0,
+                  out_gain=1.0, random_norm=True):
+    """An inference export (shc.agents.checkpoint.export_policy) of untrained networks.
+
+    ``out_gain`` scales the actor's output layer (its init is 0.01-scaled) so that the
+    parity test compares O(1) actions; ``random_norm`` gives the normalizer non-trivial
+    statistics so that its folding into the graph is tested.
+    """
+    networks = nets_lib.make_networks(spec, action_size, len(cost_names), net)
+    params = networks.init(jax.random.PRNGKey(seed))
+    params["actor"]["out"]["kernel"] = params["actor"]["out"]["kernel"] * out_gain
+    norm = norm_lib.init_normalizer(spec, ["proprio", "privileged"])
+    if random_norm:
+        rng = np.random.default_rng(seed)
+        shape = spec["proprio"][0]
+        norm["proprio"] = {"mean": jnp.asarray(0.3 * rng.normal(size=shape), jnp.float32),
+                           "var": jnp.asarray(rng.uniform(0.2, 3.0, size=shape), jnp.float32),
+                           "count": jnp.float32(100.0)}
+    cfg = {"env": env_cfg, "agent": {"network": net, "obs_clip": 5.0}}
+    sp = {"observation_spec": {k: [list(s), str(jnp.dtype(d))] for k, (s, d) in spec.items()},
+          "action_size": int(action_size), "cost_names": list(cost_names)}
+    return ckpt_lib.export_policy(str(directory), params, norm, cfg, sp)
+
+
+G1_ENV = {"kind": "g1", "ctrl_dt": 0.02, "sim_dt": 0.004, "action_scale": 0.5,
+          "goal_radius": 0.5, "min_base_height": 0.45, "min_up": 0.5, "axis_z": [0.0, 1.3],
+          "lidar": {"enabled": True, "n_rays": N_RAYS, "pattern": "mid360"}}
+
+
+@pytest.fixture(scope="module")
+def g1_export(tmp_path_factory):
+    d = tmp_path_factory.mktemp("g1")
+    ckpt = _write_export(d / "export", _g1_spec(), 29, G1_NET, G1_ENV,
+                         ("cbf", "distance", "joint_limit", "self_collision"), out_gain=100.0)
+    onnx_path, _ = onnx_export.export_onnx(ckpt, str(d / "policy.onnx"))
+    return ckpt, onnx_path
+
+
+@pytest.fixture(scope="module")
+def g1_untrained(tmp_path_factory):
+    """An untrained (as initialized) G1 policy for the runner."""
+    d = tmp_path_factory.mktemp("g1u")
+    ckpt = _write_export(d / "export", _g1_spec(), 29, G1_NET, G1_ENV,
+                         ("cbf", "distance", "joint_limit", "self_collision"),
+                         random_norm=False)
+    onnx_path, _ = onnx_export.export_onnx(ckpt, str(d / "policy.onnx"), with_robot=False)
+    return onnx_path
+
+
+def _parity(ckpt, onnx_path, steps=20, seed=1):
+    policy_fn, params, carry = ckpt_lib.load_policy(ckpt)
+    spec = json.load(open(os.path.join(ckpt, ckpt_lib.POLICY_META)))["spec"]["observation_spec"]
+    fn = jax.jit(policy_fn)
+    pol = OnnxPolicy(onnx_path)
+    rng = np.random.default_rng(seed)
+    max_a = max_h = 0.0
+    scale = 0.0
+    for t in range(steps):
+        obs = onnx_export.random_obs(pol.observation_shapes, rng, t)
+        full = dict(obs)
+        for k, (shape, dtype) in spec.items():
+            full.setdefault(k, np.zeros(shape, dtype))
+        a_j, carry = fn(params, carry, full)
+        a_o = pol(obs)
+        max_a = max(max_a, float(np.max(np.abs(np.asarray(a_j) - a_o))))
+        scale = max(scale, float(np.max(np.abs(a_o))))
+        if pol.has_state:
+            max_h = max(max_h, float(np.max(np.abs(np.asarray(carry["gru"]) - pol.state[0]))))
+    return max_a, max_h, scale, pol
+
+
+def test_export_parity_g1(g1_export):
+    """ONNX == JAX over a 20-step random episode (GRU carried, masked points, an empty frame)."""
+    ckpt, onnx_path = g1_export
+    max_a, max_h, scale, pol = _parity(ckpt, onnx_path)
+    assert pol.observation_shapes == {"proprio": (10, 129), "lidar": (N_RAYS, 3),
+                                      "lidar_mask": (N_RAYS,)}
+    assert pol.state_size == 16 and pol.action_size == 29
+    assert scale > 0.05  # the comparison is not between two near-zero outputs
+    assert max_a < 1e-5 and max_h < 1e-5, (max_a, max_h)
+
+
+@pytest.mark.parametrize("activation", ["relu", "tanh", "silu", "gelu"])
+def test_export_parity_toy_activations(tmp_path, activation):
+    from shc.envs import toy
+
+    env = toy.ToyEnv(toy.default_config())
+    net = dict(point_hidden=(16,), lidar_embed=8, gru_size=8, actor_hidden=(16,),
+               critic_hidden=(16,), activation=activation)
+    ckpt = _write_export(tmp_path / "export", env.observation_spec, env.action_size, net,
+                         {"kind": "toy"}, env.cost_names, out_gain=100.0)
+    onnx_path, jpath = onnx_export.export_onnx(ckpt, str(tmp_path / "toy.onnx"))
+    max_a, max_h, scale, _ = _parity(ckpt, onnx_path)
+    assert scale > 0.05
+    assert max_a < 1e-5 and max_h < 1e-5, (max_a, max_h)
+    meta = json.load(open(jpath))
+    assert meta["env_kind"] == "toy" and "control" not in meta
+
+
+def test_export_json_describes_inputs(g1_export):
+    _, onnx_path = g1_export
+    meta = json.load(open(meta_path(onnx_path)))
+    assert meta["input_order"] == ["proprio", "lidar", "lidar_mask", "gru_state"]
+    layout = {f["name"]: (f["start"], f["stop"]) for f in meta["inputs"][0]["frame_layout"]}
+    assert layout["joint_pos"] == (0, 29) and layout["command"] == (126, 129)
+    assert meta["control"]["rate_hz"] == pytest.approx(50.0)
+    assert meta["control"]["action_scale"] == 0.5
+    assert meta["lidar"]["n_rays"] == N_RAYS and meta["lidar"]["pattern"] == "mid360"
+    assert len(meta["lidar"]["mount_pos"]) == 3
+    robot = meta["robot"]
+    assert len(robot["default_joint_pos"]) == 29 and len(robot["joint_names"]) == 29
+    # The same description is embedded in the model.
+    import onnx
+    props = {p.key: p.value for p in onnx.load(onnx_path).metadata_props}
+    assert json.loads(props["shc"])["input_order"] == meta["input_order"]
+
+
+def test_export_cli(g1_export, tmp_path, capsys):
+    from shc import export
+
+    ckpt, _ = g1_export
+    out = tmp_path / "cli.onnx"
+    assert export.main(["--checkpoint", ckpt, "--out", str(out)]) == 0
+    assert "ok" in capsys.readouterr().out
+    assert out.exists() and os.path.exists(meta_path(str(out)))
+
+
+def test_export_bad_checkpoint(tmp_path, capsys):
+    from shc import export
+
+    assert export.main(["--checkpoint", str(tmp_path / "nope"), "--out",
+                        str(tmp_path / "p.onnx")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    with pytest.raises(onnx_export.ExportError, match="neither a policy export"):
+        onnx_export.export_onnx(str(tmp_path), str(tmp_path / "p.onnx"))
+
+
+def test_wrong_observation_size_is_rejected(g1_export):
+    _, onnx_path = g1_export
+    pol = OnnxPolicy(onnx_path)
+    obs = onnx_export.random_obs(pol.observation_shapes, np.random.default_rng(0))
+    bad = dict(obs, proprio=np.zeros((10, 128), np.float32))
+    with pytest.raises(PolicyInputError, match=r"'proprio' has shape \(10, 128\).*expects \(10, 129\)"):
+        pol(bad)
+    with pytest.raises(PolicyInputError, match="'lidar' has shape"):
+        pol(dict(obs, lidar=np.zeros((N_RAYS - 1, 3), np.float32)))
+    with pytest.raises(PolicyInputError, match="lacks"):
+        pol({"proprio": obs["proprio"]})
+    # The raw model refuses it too (fixed non-batch dims in the graph).
+    feed = {k: v[None] for k, v in bad.items()}
+    feed["gru_state"] = np.zeros((1, 16), np.float32)
+    with pytest.raises(Exception, match="(?i)dimension|shape"):
+        pol.session.run(None, feed)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        OnnxPolicy(onnx_path + ".missing")
+
+
+# ----------------------------------------------------------------------------- runner
+@pytest.fixture(scope="module")
+def runner(g1_untrained):
+    from shc.deploy import mujoco_runner as mr
+    return mr.MujocoRunner(g1_untrained, "suspended", seed=0, lidar_noise=False)
+
+
+def test_runner_steps_a_scenario(runner):
+    res = runner.run(seconds=2.0, keep_going=True)
+    assert res["steps"] == 100
+    tr = runner.trajectory()
+    assert tr.xy.shape == (100, 2) and np.all(np.isfinite(tr.xy))
+    m = res["metrics"]
+    assert set(m) >= {"success", "collision", "fall", "timeout", "min_d_obs", "path_length"}
+    assert not m["diverged"]
+    assert runner.obs["lidar"].shape == (N_RAYS, 3) and runner.obs["lidar_mask"].any()
+    assert runner.lidar_index == (101 * N_RAYS) % runner.pattern.length
+
+
+def test_runner_with_lidar_noise(g1_untrained):
+    from shc.deploy import mujoco_runner as mr
+    r = mr.MujocoRunner(g1_untrained, "dynamic", seed=1, lidar_noise=True)
+    res = r.run(seconds=0.2, keep_going=True)
+    assert res["steps"] == 10 and res["lidar_noise"]
+
+
+def test_runner_lidar_matches_shc_lidar(runner):
+    """mj_multiRay + NumPy sensor model == shc.lidar.scan on the same scene and pose (noise off)."""
+    from shc.envs import lidar_obs
+    from shc.envs import obstacles as obs_lib
+    from shc.lidar import pattern as pattern_lib
+    from shc.lidar import sensor
+
+    r = runner
+    lay = r.layout
+    o_np = lay["obstacles"]
+    i = int(np.argmax(o_np["active"]))
+    # Stand 1.2 m in front of the platform, facing it: many returns on the obstacle.
+    r.layout = dict(lay, start=np.array([o_np["pos"][i, 0] - 1.2, o_np["pos"][i, 1], 0.0]))
+    try:
+        r.reset()
+    finally:
+        r.layout = lay
+    d = r.data
+    o = obs_lib.Obstacles(**{k: jnp.asarray(v) for k, v in o_np.items()})
+    geoms = lidar_obs.obstacle_geoms(o, np.asarray(r.slot_kinds))
+    pos = d.site_xpos[r.scene.lidar_site].copy()
+    mat = d.site_xmat[r.scene.lidar_site].reshape(3, 3).copy()
+    pat = pattern_lib.mid360_pattern(pad=N_RAYS)
+    params = sensor.params_from_config(sensor.default_config()).noise_free()
+    on_obstacle = 0
+    for start in (0, 123_456, pat.length - 100):   # includes a window that wraps around
+        dirs = np.asarray(pattern_lib.directions(pat, start, N_RAYS))
+        np.testing.assert_allclose(r.pattern.directions(start), dirs, atol=1e-6)
+        pj, mj = sensor.scan(params, jax.random.PRNGKey(0), geoms, pos, mat, dirs)
+        pn, mn = r.lidar.scan(d, dirs, r.sensor)
+        pj, mj = np.asarray(pj), np.asarray(mj)
+        assert np.mean(mj != mn) < 0.002, (mj.sum(), mn.sum())
+        both = mj & mn
+        np.testing.assert_allclose(pn[both], pj[both], atol=2e-4)
+        world = pn[both] @ mat.T + pos
+        on_obstacle += int(np.sum(world[:, 2] > 0.05))
+    assert on_obstacle > 50
+
+
+def test_runner_detects_obstacle_contact(runner):
+    r = runner
+    lay = r.layout
+    o = lay["obstacles"]
+    i = int(np.argmax(o["active"]))
+    r.layout = dict(lay, start=np.array([o["pos"][i, 0], o["pos"][i, 1], 0.0]))
+    try:
+        r.reset()
+        for _ in range(5):
+            out = r.step()
+            if out["done"]:
+                break
+    finally:
+        r.layout = lay
+    assert any(r.record["collision"]), "robot inside the platform but no contact"
+    assert r.metrics()["collision"]
+
+
+def test_numpy_task_twins_match_jax():
+    from shc.deploy import mujoco_runner as mr
+    from shc.envs import commands, geometry, scenarios
+    from shc.envs import obstacles as obs_lib
+
+    lay = scenarios.make_layout("cluttered", jax.random.PRNGKey(3))
+    o_np = {f: np.asarray(getattr(lay.obstacles, f)) for f in
+            ("kind", "pos", "yaw", "size", "vel", "active", "human")}
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        p = rng.uniform([-1, -3], [12, 3])
+        dj = np.asarray(geometry.segment_distance(jnp.asarray(p, jnp.float32), jnp.asarray(0.0),
+                                                  jnp.asarray(1.3), lay.obstacles)[0])
+        np.testing.assert_allclose(mr.axis_distance(p, 0.0, 1.3, o_np), dj, atol=1e-4)
+        yaw, g = rng.uniform(-3, 3), rng.uniform(-5, 5, 2)
+        cj = np.asarray(commands.goal_command(jnp.asarray(p), jnp.asarray(yaw), jnp.asarray(g),
+                                              0.8))
+        np.testing.assert_allclose(mr.goal_command(p, yaw, g, 0.8), cj, atol=1e-5)
+    assert obs_lib.BOX == mr.BOX and obs_lib.SPHERE == mr.SPHERE
+
+
+def test_runner_bad_inputs(g1_untrained, tmp_path, capsys, monkeypatch):
+    from shc.deploy import mujoco_runner as mr
+
+    with pytest.raises(ValueError, match="unknown scenario 'nowhere'; known scenarios: suspended"):
+        mr.MujocoRunner(g1_untrained, "nowhere")
+    assert mr.main(["--policy", g1_untrained, "--scenario", "nowhere"]) == 2
+    assert "unknown scenario" in capsys.readouterr().err
+    assert mr.main(["--policy", str(tmp_path / "none.onnx"), "--scenario", "suspended"]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr(mr.sys, "platform", "linux")
+    assert mr.main(["--policy", g1_untrained, "--scenario", "suspended", "--viewer"]) == 2
+    assert "needs a display" in capsys.readouterr().err
+    try:
+        import mediapy  # noqa: F401
+    except ModuleNotFoundError:
+        assert mr.main(["--policy", g1_untrained, "--scenario", "suspended",
+                        "--video", str(tmp_path / "v.mp4")]) == 2
+        assert "mediapy" in capsys.readouterr().err
+
+
+def test_runner_rejects_toy_policy(tmp_path):
+    from shc.deploy import mujoco_runner as mr
+    from shc.envs import toy
+
+    env = toy.ToyEnv(toy.default_config())
+    net = dict(point_hidden=(8,), lidar_embed=8, gru_size=8, actor_hidden=(8,),
+               critic_hidden=(8,))
+    ckpt = _write_export(tmp_path / "e", env.observation_spec, env.action_size, net,
+                         {"kind": "toy"}, env.cost_names)
+    onnx_path, _ = onnx_export.export_onnx(ckpt, str(tmp_path / "toy.onnx"))
+    with pytest.raises(ValueError, match="G1 policies only"):
+        mr.MujocoRunner(onnx_path, "suspended")
