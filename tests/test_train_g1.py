@@ -1,0 +1,29 @@
+"""The learner on the real G1 env: one compile, two steps, LiDAR and per-env curriculum."""
+
+import jax
+import numpy as np
+
+from configs import g1 as g1_configs
+from shc.agents import learner as learner_lib
+from shc.envs import nav
+
+
+def test_g1_smoke_train_step_runs_twice_with_lidar_and_curriculum():
+    cfg = g1_configs.get_config("smoke")
+    env = nav.NavEnv(cfg.env)
+    assert env.observation_spec["lidar"][0] == (cfg.env.lidar.n_rays, 3)
+    learner = learner_lib.make_learner(env, cfg)
+    state = learner.init(jax.random.PRNGKey(0))
+    n = cfg.train.num_envs
+    assert state.curriculum.level.shape == (n,)
+    for _ in range(2):
+        state, m = learner.train_step(state)
+    m = jax.device_get(m)
+    assert learner.train_step.trace_count() == 1
+    assert int(state.env_steps) == 2 * n * cfg.train.unroll_length
+    for k in ("loss/total", "rollout/reward", "rollout/cost/cbf", "curriculum/level_mean"):
+        assert np.isfinite(m[k]), k
+    for leaf in jax.tree.leaves(state.params):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    levels = np.asarray(state.curriculum.level)
+    assert np.all((levels >= 0.0) & (levels <= 1.0))
