@@ -1,6 +1,5 @@
 """The G1 navigation environment: model, geometry, rewards/costs, physics, resets."""
 
-import os
 
 import jax
 import jax.numpy as jnp

@@ -296,8 +296,11 @@ def test_lidar_free_ppo_lag_drop_timeouts_with_curriculum():
     lam = np.asarray(state.lagrange)
     assert lam.shape == (2,) and np.all(lam >= 0)
     # the curriculum hook rises with success
-    cur = env.update_curriculum(state.curriculum, {"episode_end/success": jnp.float32(1.0)})
+    done = jnp.ones((4, 8))
+    cur = env.update_curriculum(state.curriculum, done, {"success": jnp.ones((4, 8))})
     assert float(cur["level"]) > float(state.curriculum["level"])
+    cur = env.update_curriculum(state.curriculum, done, {"success": jnp.zeros((4, 8))})
+    assert float(cur["level"]) == float(state.curriculum["level"])
 
 
 # --------------------------------------------------------------------------------------

@@ -27,3 +27,18 @@ def test_g1_smoke_train_step_runs_twice_with_lidar_and_curriculum():
         assert np.all(np.isfinite(np.asarray(leaf)))
     levels = np.asarray(state.curriculum.level)
     assert np.all((levels >= 0.0) & (levels <= 1.0))
+
+
+def test_nav_env_curriculum_moves_each_env_by_its_own_episodes():
+    import jax.numpy as jnp
+    env = nav.NavEnv(nav.default_config())
+    cur = env.init_curriculum(3)
+    cur = cur.replace(level=jnp.full((3,), 0.5))
+    done = jnp.array([[1.0, 1.0, 0.0], [0.0, 0.0, 0.0]])  # [T=2, B=3]
+    metrics = {"success": jnp.array([[1.0, 0.0, 0.0], [0.0, 0.0, 0.0]]),
+               "collision": jnp.array([[0.0, 1.0, 0.0], [0.0, 0.0, 0.0]]),
+               "fall": jnp.zeros((2, 3))}
+    new = env.update_curriculum(cur, done, metrics)
+    np.testing.assert_allclose(new.level, [0.55, 0.4, 0.5], atol=1e-6)
+    p = env.apply_curriculum(env.default_params(), new)
+    assert p.difficulty.shape == (3,) and env.curriculum_axes(p).difficulty == 0

@@ -29,7 +29,6 @@ Observations (``state.obs``):
 
 from __future__ import annotations
 
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -401,7 +400,7 @@ class NavEnv:
             lidar_index=jnp.zeros((), jnp.int32),
             lidar_mount=None if self._lidar is None else self._lidar.sample_mount(params.lidar, k_lidar),
         )
-        obs, info, extras = self._observe(params, data, info, jnp.zeros(NU), first=True)
+        obs, info, _ = self._observe(params, data, info, jnp.zeros(NU), first=True)
         metrics = self._zero_metrics()
         return EnvState(data=data, obs=obs, reward=jnp.zeros(()),
                         cost=jnp.zeros((len(self.cost_names),)), done=jnp.zeros(()),
