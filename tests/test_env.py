@@ -285,6 +285,8 @@ def test_reset_step_shapes_and_determinism(g1_env, g1_fns):
     # The newest history frame is the current one; the action slot holds the action.
     np.testing.assert_allclose(t1.obs["proprio"][:, -1, 87:116], act, atol=1e-6)
     np.testing.assert_array_equal(t1.obs["proprio"][:, -2], s1.obs["proprio"][:, -1])
+    # ... and the command slot the command the next action is asked to follow.
+    np.testing.assert_allclose(t1.obs["proprio"][:, -1, -3:], t1.info.command, atol=1e-6)
 
 
 def test_reset_draws_a_fresh_layout_each_episode(g1_env, g1_fns):

@@ -446,7 +446,8 @@ class NavEnv:
         command = jnp.where(info.goal_directed, gcmd, joy)
 
         info = info.replace(rng=rng, step=info.step + 1, obstacles=obst)
-        obs, new_info, q = self._observe(params, new_data, info, action, key=k_obs)
+        obs, new_info, q = self._observe(params, new_data, info, action, key=k_obs,
+                                         next_command=command)
         # Terminations.
         up = -q.quantities.gravity[2]
         fall = (q.quantities.base_height < self.cfg.min_base_height) | (up < self.cfg.min_up)
@@ -478,8 +479,13 @@ class NavEnv:
                         metrics=metrics, info=new_info)
 
     # ------------------------------------------------------------------ observation
-    def _observe(self, params, data, info: EnvInfo, action, key=None, first=False):
-        """Observations and the step quantities shared by rewards, costs and metrics."""
+    def _observe(self, params, data, info: EnvInfo, action, key=None, first=False,
+                 next_command=None):
+        """Observations and the step quantities shared by rewards, costs and metrics.
+
+        The rewards of this step track ``info.command`` (what the policy was given);
+        the observation carries ``next_command``, the command for the next action.
+        """
         qpos, qvel = data.qpos, data.qvel
         rot = _quat_to_mat(qpos[3:7])
         v_world = qvel[:3]
@@ -491,9 +497,10 @@ class NavEnv:
         jacc = jnp.where(first, 0.0, (jv - info.prev_qvel) / self.cfg.ctrl_dt)
         base_acc = jnp.where(first, 0.0, (v_world - info.prev_base_vel) / self.cfg.ctrl_dt)
         cmd = info.command
+        obs_cmd = cmd if next_command is None else next_command
 
         frame = jnp.concatenate([jq - self._default_act, jv, jacc, action, lin_vel, ang_vel,
-                                 gravity, height[None], cmd])
+                                 gravity, height[None], obs_cmd])
         if key is not None:
             scales = jnp.concatenate([
                 jnp.full(NU, params.noise_joint_pos), jnp.full(NU, params.noise_joint_vel),
