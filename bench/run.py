@@ -58,7 +58,7 @@ def _row(name, n_envs, steps_per_call, compile_s, call_s, extra=None):
     return r
 
 
-def make_env(lidar_rays: int | None, tiny: bool):
+def make_env(lidar_rays: int | None):
     from shc.envs import nav
     cfg = nav.default_config()
     if lidar_rays:
@@ -161,7 +161,7 @@ def main(argv=None):
         raise SystemExit(f"unknown --only item(s) {sorted(only - known)}; known: {sorted(known)}")
     os.makedirs(a.out, exist_ok=True)
     rows = []
-    base = make_env(None, a.tiny)
+    base = make_env(None)
     lidar_envs = {}
     for n in envs:
         print(f"== {n} envs", flush=True)
@@ -181,7 +181,7 @@ def main(argv=None):
         if "lidar" in only:
             for r in [int(x) for x in a.lidar_rays.split(",")]:
                 if r not in lidar_envs:
-                    lidar_envs[r] = make_env(r, a.tiny)
+                    lidar_envs[r] = make_env(r)
                 rows.append(bench_env(lidar_envs[r], n, a.steps, a.repeats,
                                       f"env step, LiDAR {r} rays"))
     meta = dict(date=time.strftime("%Y-%m-%d"), device=str(jax.devices()[0].device_kind),

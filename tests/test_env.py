@@ -68,9 +68,7 @@ def _layout(kind, pos, size, yaw=0.0, vel=(0.0, 0.0, 0.0), human=False):
                      active=jnp.array([True]), human=jnp.array([human]))
 
 
-_MJ = {obs_lib.BOX: mujoco.mjtGeom.mjGEOM_BOX, obs_lib.CAPSULE: mujoco.mjtGeom.mjGEOM_CAPSULE,
-       obs_lib.CYLINDER: mujoco.mjtGeom.mjGEOM_CYLINDER,
-       obs_lib.SPHERE: mujoco.mjtGeom.mjGEOM_SPHERE}
+_MJ = robot.MJ_GEOM_TYPE
 
 
 def test_d_obs_matches_mujoco_geom_distance():

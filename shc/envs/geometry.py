@@ -90,13 +90,9 @@ def nearest(dist, normal, closest):
     return dist[i], normal[i], closest[i], i
 
 
-def point_distance(points: jax.Array, o: obs_lib.Obstacles) -> jax.Array:
-    """Signed distance of points [P, 3] to every obstacle: f32 [P, K] (FAR if inactive)."""
-    return jax.vmap(lambda p: segment_distance(p[:2], p[2], p[2], o)[0])(points)
-
-
 def point_distance_normal(points: jax.Array, o: obs_lib.Obstacles):
-    """As :func:`point_distance`, also the normals [P, K, 3]."""
+    """Signed distance of points [P, 3] to every obstacle, f32 [P, K] (FAR if inactive),
+    and the obstacle normals [P, K, 3]."""
     return jax.vmap(lambda p: segment_distance(p[:2], p[2], p[2], o)[:2])(points)
 
 

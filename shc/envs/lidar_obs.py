@@ -15,14 +15,12 @@ import mujoco
 import numpy as np
 
 from shc.envs import obstacles as obs_lib
+from shc.envs import robot
 from shc.lidar import geoms as geoms_lib
 from shc.lidar import pattern as pattern_lib
 from shc.lidar import sensor
 
-_MJ_CODE = {obs_lib.BOX: int(mujoco.mjtGeom.mjGEOM_BOX),
-            obs_lib.CAPSULE: int(mujoco.mjtGeom.mjGEOM_CAPSULE),
-            obs_lib.CYLINDER: int(mujoco.mjtGeom.mjGEOM_CYLINDER),
-            obs_lib.SPHERE: int(mujoco.mjtGeom.mjGEOM_SPHERE)}
+_MJ_CODE = {k: int(t) for k, t in robot.MJ_GEOM_TYPE.items()}
 
 
 def obstacle_geoms(o: obs_lib.Obstacles, slot_kinds) -> geoms_lib.Geoms:

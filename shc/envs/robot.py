@@ -36,7 +36,8 @@ LIDAR_MOUNT_POS = (0.0002835, 0.00003, 0.428434)
 LIDAR_MOUNT_RPY = (np.pi, 0.0511, 0.0)
 PARK_POS = obs_lib.PARK_POS
 
-_MJ_TYPE = {
+# Obstacle kind -> MuJoCo geom type (the one map; the LiDAR and tests use it too).
+MJ_GEOM_TYPE = {
     obs_lib.BOX: mujoco.mjtGeom.mjGEOM_BOX,
     obs_lib.CAPSULE: mujoco.mjtGeom.mjGEOM_CAPSULE,
     obs_lib.CYLINDER: mujoco.mjtGeom.mjGEOM_CYLINDER,
@@ -132,11 +133,11 @@ def build_spec(*, strip_meshes: bool = True, contacts: str = "feet",
                    group=5)
 
     for i, kind in enumerate(slot_kinds):
-        if kind not in _MJ_TYPE:
+        if kind not in MJ_GEOM_TYPE:
             raise ValueError(f"unknown obstacle slot kind {kind!r}")
         body = spec.worldbody.add_body(name=f"obstacle_{i}", mocap=True, pos=list(PARK_POS))
         size = obs_lib.DEFAULT_SIZE[kind]
-        body.add_geom(name=f"obstacle_{i}_geom", type=_MJ_TYPE[kind], size=list(size),
+        body.add_geom(name=f"obstacle_{i}_geom", type=MJ_GEOM_TYPE[kind], size=list(size),
                       contype=0, conaffinity=0, rgba=[0.8, 0.4, 0.2, 1.0], group=1)
     return spec
 

@@ -74,7 +74,7 @@ def random_obstacles(key, slot_kinds, start_xy, goal_xy, cfg, difficulty):
     xy = start_xy[None] + t[:, None] * along[None] + lat[:, None] * perp[None]
 
     is_box, is_cap = kind == obs_lib.BOX, kind == obs_lib.CAPSULE
-    is_cyl, is_sph = kind == obs_lib.CYLINDER, kind == obs_lib.SPHERE
+    is_cyl = kind == obs_lib.CYLINDER  # everything else is a sphere
     # Boxes: standing blocks/walls, or suspended platforms (bottom between knee and head).
     bx = _u(ks[2], 0.1, 0.5, (k, 2))
     suspended = jax.random.bernoulli(ks[3], cfg.suspended_prob, (k,)) & is_box
