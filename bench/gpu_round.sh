@@ -1,16 +1,18 @@
 #!/usr/bin/env bash
-# One device call: env/physics/LiDAR benchmarks, caster comparison, train step.
+# One device call: physics floor, env step with/without LiDAR, policy forward, train
+# step, Brax PPO (bench.run), then the caster comparison (bench.lidar_bench).
 # Usage on the device: source .device/prelude.sh && bash bench/gpu_round.sh
+# Knobs (env vars): ENVS, RAYS, TRAIN_RAYS, ONLY, LB_ENVS, LB_RAYS, LB_CASTERS,
+# RUN_SECS / LB_SECS (time caps of the two parts).
 set -u
 OUT=${OUT:-/tmp/out}
-mkdir -p "$OUT"
+mkdir -p "$OUT/bench"
 export PYTHONUNBUFFERED=1
-python3 -m bench.run --out "$OUT/bench" --envs "${ENVS:-4096}" --only floor,env,lidar \
-  --lidar-rays "${RAYS:-1000,4000}" --steps 10 --repeats 3 2>&1 | grep -v -i warp | tee "$OUT/bench.log"
-python3 -m bench.lidar_bench --envs "${LB_ENVS:-1024,4096}" --rays "${LB_RAYS:-4000,20000}" \
-  --casters ours_static,ours_sensor_static,mjx,mujoco_lidar --repeats 5 \
-  --max-case-seconds 10 --out "$OUT/lidar_bench.json" 2>&1 | grep -v -i warp | tee "$OUT/lidar_bench.log"
-if [ "${TRAIN:-1}" = 1 ]; then
-  python3 -m bench.run --out "$OUT/train" --envs "${ENVS:-4096}" --only train --lidar-rays 4000 \
-    --repeats 2 2>&1 | grep -v -i warp | tee "$OUT/train.log"
-fi
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jaxcache}
+timeout -k 20 "${RUN_SECS:-420}" python3 -m bench.run --out "$OUT/bench" --envs "${ENVS:-4096}" \
+  --only "${ONLY:-floor,env,lidar,policy,train,brax}" --lidar-rays "${RAYS:-4000}" \
+  --train-rays "${TRAIN_RAYS:-0}" --steps 10 --repeats 3 2>&1 | grep -v -i warp | tee "$OUT/bench.log"
+timeout -k 20 "${LB_SECS:-150}" python3 -m bench.lidar_bench --envs "${LB_ENVS:-4096}" \
+  --rays "${LB_RAYS:-4000}" --casters "${LB_CASTERS:-ours_static,ours_sensor_static,mjx,mujoco_lidar}" \
+  --repeats 5 --max-case-seconds 10 --out "$OUT/lidar_bench.json" 2>&1 | grep -v -i warp \
+  | tee "$OUT/lidar_bench.log"

@@ -6,8 +6,10 @@
 Every number is measured after a warm-up call, device-synchronized
 (``block_until_ready``), as the median of ``--repeats`` timed calls; compile time
 is reported separately. Each timed call runs ``--steps`` control steps inside one
-``lax.scan`` so host dispatch does not count. Peak device memory is read from
-``device.memory_stats()`` where the backend reports it (GPU), else ``n/a``.
+``lax.scan`` so host dispatch does not count. Memory: ``XLA GiB`` is what the one
+compiled computation needs (XLA's memory analysis: arguments, outputs, temporaries);
+``process peak`` is ``device.memory_stats()["peak_bytes_in_use"]`` so far in the
+process (GPU only; cumulative, so it never drops from row to row).
 Prints one markdown table (last) and writes ``DIR/bench.json``.
 """
 
@@ -33,11 +35,29 @@ def _peak_bytes():
         return None
 
 
+def _mem_gib(compiled):
+    """Device memory one compiled computation needs (arguments + outputs + temporaries,
+    from XLA's memory analysis), GiB; None where the backend does not say."""
+    try:
+        m = compiled.memory_analysis()
+        b = (m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
+             - m.alias_size_in_bytes)
+        return round(b / 2**30, 3)
+    except Exception:  # noqa: BLE001
+        return None
+
+
+_LAST_MEM = {}
+
+
 def _time(fn, args, repeats):
     t0 = time.perf_counter()
-    out = fn(*args)
+    compiled = fn.lower(*args).compile()
+    _LAST_MEM["gib"] = _mem_gib(compiled)
+    out = compiled(*args)
     jax.block_until_ready(out)
     compile_s = time.perf_counter() - t0
+    fn = compiled
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -50,7 +70,8 @@ def _time(fn, args, repeats):
 def _row(name, n_envs, steps_per_call, compile_s, call_s, extra=None):
     r = dict(name=name, num_envs=n_envs, compile_s=round(compile_s, 2),
              call_s=call_s, env_steps_per_s=n_envs * steps_per_call / call_s,
-             peak_mem_gib=(None if _peak_bytes() is None else round(_peak_bytes() / 2**30, 2)))
+             peak_mem_gib=(None if _peak_bytes() is None else round(_peak_bytes() / 2**30, 2)),
+             xla_mem_gib=_LAST_MEM.pop("gib", None))
     if extra:
         r.update(extra)
     print(f"  {name:34s} envs={n_envs:5d} compile={compile_s:6.1f}s "
@@ -107,10 +128,8 @@ def bench_env(env, n, steps, repeats, name):
     return _row(name, n, steps, c, t)
 
 
-def bench_train(n, rays, repeats, variant="p3o_cbf"):
-    """The full training step (rollout + GAE + update) of ``variant``."""
+def _g1_train_config(variant, n, rays):
     from configs import g1 as g1_configs
-    from shc.agents import learner as learner_lib
     from shc.lidar import sensor
     cfg = g1_configs.get_config(variant)
     with cfg.unlocked():
@@ -120,7 +139,17 @@ def bench_train(n, rays, repeats, variant="p3o_cbf"):
             lc.enabled = True
             lc.n_rays = rays
             cfg.env.lidar = lc
+        else:
+            cfg.env.lidar.enabled = False
+    return cfg
+
+
+def bench_train(n, rays, repeats, variant="p3o_cbf"):
+    """The full training step (rollout + GAE + update) of ``variant``; ``rays=0``: no
+    LiDAR (then the policy is an MLP: no point encoder, no GRU)."""
+    from shc.agents import learner as learner_lib
     from shc.envs import nav
+    cfg = _g1_train_config(variant, n, rays)
     env = nav.NavEnv(cfg.env)
     init, train_step = learner_lib.make_train_step(env, cfg)
     t0 = time.perf_counter()
@@ -142,6 +171,102 @@ def bench_train(n, rays, repeats, variant="p3o_cbf"):
                 float(np.median(times)), dict(init_s=round(init_s, 1)))
 
 
+def bench_policy(n, rays, steps, repeats, variant="p3o_cbf"):
+    """The actor-critic forward pass alone (normalizer, point encoder, GRU, MLP heads),
+    ``steps`` calls scanned, on random observations of the env's spec."""
+    from shc.agents import learner as learner_lib
+    from shc.envs import nav
+    cfg = _g1_train_config(variant, n, rays)
+    env = nav.NavEnv(cfg.env)
+    lr = learner_lib.make_learner(env, cfg)
+    nets = lr.networks
+    params = nets.init(jax.random.PRNGKey(0))
+    spec = nets.observation_spec
+    k = jax.random.PRNGKey(1)
+    obs = {}
+    for name, (shape, dtype) in spec.items():
+        k, sub = jax.random.split(k)
+        if jax.numpy.dtype(dtype) == jax.numpy.bool_:
+            obs[name] = jax.random.bernoulli(sub, 0.7, (n, *shape))
+        else:
+            obs[name] = jax.random.normal(sub, (n, *shape), dtype)
+    carry = nets.init_carry((n,))
+
+    @jax.jit
+    def run(params, obs, carry):
+        def body(c, _):
+            out, c = nets.apply_step(params, obs, c, jax.numpy.zeros((n,)))
+            return c, out["mean"][0, 0]
+        return jax.lax.scan(body, carry, None, length=steps)
+
+    c, t, _ = _time(run, (params, obs, carry), repeats)
+    return _row(f"policy forward, LiDAR {rays or 0} rays", n, steps, c, t)
+
+
+def _shim_device_put_replicated():
+    """brax 0.14 still calls ``jax.device_put_replicated``, which jax >= 0.10 removed
+    (the call raises AttributeError): put back the documented equivalent, a leading
+    device axis that ``pmap`` splits over ``devices``."""
+    try:
+        jax.device_put_replicated  # noqa: B018 - probe
+        return
+    except AttributeError:
+        pass
+
+    def device_put_replicated(x, devices):
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+        sh = NamedSharding(Mesh(np.array(devices), ("d",)), PartitionSpec("d"))
+        n = len(devices)
+        return jax.tree.map(
+            lambda a: jax.device_put(jax.numpy.stack([jax.numpy.asarray(a)] * n), sh), x)
+
+    jax.device_put_replicated = device_put_replicated
+
+
+def bench_brax(n, unroll_length=24, num_minibatches=4, epochs=5, steps_per_epoch=5):
+    """Brax's own PPO trainer on the shc env without LiDAR (MLP policy, proprio
+    observation), same env count, unroll length, minibatches and epochs as the shc
+    config. Brax times every epoch of ``steps_per_epoch`` training steps; the first
+    includes compilation, the last of the later ones is reported."""
+    from brax.training.agents.ppo import train as brax_ppo
+    from shc.envs import brax_env, nav
+    _shim_device_put_replicated()
+    cfg = nav.default_config()
+    env = brax_env.BraxNavEnv(nav.NavEnv(cfg))
+    batch = n // num_minibatches
+    per_step = batch * num_minibatches * unroll_length
+    sps, t_first = [], []
+    t0 = time.perf_counter()
+
+    def progress(step, metrics):
+        if "training/sps" in metrics:
+            sps.append(float(metrics["training/sps"]))
+            t_first.append(time.perf_counter() - t0)
+
+    brax_ppo.train(env, num_timesteps=3 * steps_per_epoch * per_step, num_envs=n,
+                   episode_length=int(cfg.episode_length), unroll_length=unroll_length,
+                   batch_size=batch, num_minibatches=num_minibatches,
+                   num_updates_per_batch=epochs, normalize_observations=True,
+                   num_evals=4, run_evals=False, progress_fn=progress, seed=0)
+    if not sps:
+        raise RuntimeError("Brax PPO reported no training/sps")
+    call_s = steps_per_epoch * per_step / sps[-1]
+    return _row("Brax PPO (MLP, no LiDAR)", n, steps_per_epoch * unroll_length,
+                t_first[0] if t_first else 0.0, call_s,
+                dict(epochs_sps=[round(x) for x in sps]))
+
+
+def _guard(name, n, fn, *args):
+    """Run one measurement; a failure is reported in its row, the rest goes on."""
+    try:
+        return fn(*args)
+    except Exception as e:  # noqa: BLE001 - report and go on with the rest
+        import traceback
+        traceback.print_exc()
+        return dict(name=name, num_envs=n, compile_s=0, env_steps_per_s=0, peak_mem_gib=None,
+                    error=repr(e))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", required=True)
@@ -150,40 +275,18 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--lidar-rays", default="1000,4000")
+    ap.add_argument("--train-rays", default="0,4000",
+                    help="LiDAR rays for the train / policy rows (0: no LiDAR, MLP policy)")
     ap.add_argument("--tiny", action="store_true", help="CPU smoke: 2 envs, 2 steps, 1 repeat")
     a = ap.parse_args(argv)
     if a.tiny:
-        a.envs, a.steps, a.repeats, a.lidar_rays = "2", 2, 1, "64"
+        a.envs, a.steps, a.repeats, a.lidar_rays, a.train_rays = "4", 2, 1, "64", "0,64"
     envs = [int(x) for x in a.envs.split(",")]
     only = set(a.only.split(","))
     known = {"floor", "env", "lidar", "policy", "train", "brax"}
     if only - known:
         raise SystemExit(f"unknown --only item(s) {sorted(only - known)}; known: {sorted(known)}")
     os.makedirs(a.out, exist_ok=True)
-    rows = []
-    base = make_env(None)
-    lidar_envs = {}
-    for n in envs:
-        print(f"== {n} envs", flush=True)
-        if "train" in only:
-            for r in [int(x) for x in a.lidar_rays.split(",")]:
-                try:
-                    rows.append(bench_train(n, r, a.repeats))
-                except Exception as e:  # noqa: BLE001 - report and go on with the rest
-                    import traceback
-                    traceback.print_exc()
-                    rows.append(dict(name=f"train step LiDAR {r}", num_envs=n, compile_s=0,
-                                     env_steps_per_s=0, peak_mem_gib=None, error=repr(e)))
-        if "floor" in only:
-            rows.append(bench_floor(base, n, a.steps, a.repeats))
-        if "env" in only:
-            rows.append(bench_env(base, n, a.steps, a.repeats, "env step, no LiDAR"))
-        if "lidar" in only:
-            for r in [int(x) for x in a.lidar_rays.split(",")]:
-                if r not in lidar_envs:
-                    lidar_envs[r] = make_env(r)
-                rows.append(bench_env(lidar_envs[r], n, a.steps, a.repeats,
-                                      f"env step, LiDAR {r} rays"))
     meta = dict(date=time.strftime("%Y-%m-%d"), device=str(jax.devices()[0].device_kind),
                 backend=jax.default_backend(), jax=jax.__version__,
                 python=platform.python_version(), steps_per_call=a.steps, repeats=a.repeats)
@@ -194,14 +297,43 @@ def main(argv=None):
                                         capture_output=True, text=True).stdout.strip()
     except Exception:  # noqa: BLE001
         pass
-    with open(os.path.join(a.out, "bench.json"), "w") as f:
-        json.dump(dict(meta=meta, rows=rows), f, indent=1)
+    rows = []
+
+    def add(row):  # bench.json is rewritten after every row: a killed run keeps its rows
+        rows.append(row)
+        with open(os.path.join(a.out, "bench.json"), "w") as f:
+            json.dump(dict(meta=meta, rows=rows), f, indent=1)
+
+    base = make_env(None)
+    lidar_envs = {}
+    for n in envs:
+        print(f"== {n} envs", flush=True)
+        if "floor" in only:
+            add(_guard("physics floor", n, bench_floor, base, n, a.steps, a.repeats))
+        if "env" in only:
+            add(_guard("env step, no LiDAR", n, bench_env, base, n, a.steps, a.repeats,
+                       "env step, no LiDAR"))
+        if "lidar" in only:
+            for r in [int(x) for x in a.lidar_rays.split(",")]:
+                if r not in lidar_envs:
+                    lidar_envs[r] = make_env(r)
+                add(_guard(f"env step, LiDAR {r} rays", n, bench_env, lidar_envs[r], n,
+                           a.steps, a.repeats, f"env step, LiDAR {r} rays"))
+        if "policy" in only:
+            for r in sorted({0, *[int(x) for x in a.lidar_rays.split(",")]}):
+                add(_guard(f"policy forward LiDAR {r}", n, bench_policy, n, r,
+                           a.steps, a.repeats))
+        if "train" in only:
+            for r in [int(x) for x in a.train_rays.split(",")]:
+                add(_guard(f"train step LiDAR {r}", n, bench_train, n, r, a.repeats))
+        if "brax" in only:
+            add(_guard("Brax PPO", n, bench_brax, n))
     print(f"\n{meta}")
-    print("| measurement | envs | compile s | env steps/s | peak GiB |")
-    print("|---|---|---|---|---|")
+    print("| measurement | envs | compile s | env steps/s | XLA GiB | process peak GiB |")
+    print("|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['name']} | {r['num_envs']} | {r['compile_s']} | "
-              f"{r['env_steps_per_s']:,.0f} | {r['peak_mem_gib']} |")
+              f"{r['env_steps_per_s']:,.0f} | {r.get('xla_mem_gib')} | {r['peak_mem_gib']} |")
 
 
 if __name__ == "__main__":

@@ -42,6 +42,7 @@ def _network(**kw) -> ml_collections.ConfigDict:
     n.init_log_std = 0.0
     n.value_grad_to_perception = True
     n.remat_encoder = True        # recompute point features in backprop (memory)
+    n.critic_proprio_frames = 1   # critics: latest proprio frame + privileged (0: history)
     n.update(kw)
     return n
 

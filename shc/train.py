@@ -61,6 +61,15 @@ def make_eval_hook(cfg, env, learner) -> Callable[[Any, int], dict] | None:
     return getattr(importlib.import_module(mod), fn)(env, cfg, learner)
 
 
+def peak_memory_gib() -> float | None:
+    """Peak device memory of this process so far (GPU backends report it), GiB."""
+    try:
+        b = (jax.local_devices()[0].memory_stats() or {}).get("peak_bytes_in_use")
+    except Exception:  # noqa: BLE001 - not every backend reports memory
+        return None
+    return None if b is None else b / 2**30
+
+
 def _fmt_time(seconds: float) -> str:
     if not math.isfinite(seconds):
         return "?"
@@ -166,7 +175,9 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
             step += 1
             if step == start_step + 1:
                 jax.block_until_ready(metrics)
-                log(f"first step (incl. compile) took {time.time() - t_start:.1f}s")
+                mem = peak_memory_gib()
+                log(f"first step (incl. compile) took {time.time() - t_start:.1f}s"
+                    + ("" if mem is None else f", peak device memory {mem:.2f} GiB"))
                 win_t, win_step = time.time(), step
             if step % log_every == 0 or step == total:
                 m = {k: float(v) for k, v in jax.device_get(metrics).items()}
@@ -181,6 +192,9 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
                         writer.add_scalar(k, v, step)
                 if math.isfinite(sps):
                     writer.add_scalar("perf/env_steps_per_s", sps, step)
+                mem = peak_memory_gib()
+                if mem is not None:
+                    writer.add_scalar("perf/peak_mem_gib", mem, step)
                 writer.add_scalar("perf/env_steps", step * B * T, step)
                 writer.flush()
             if eval_hook is not None and eval_every > 0 and step % eval_every == 0:

@@ -12,8 +12,8 @@ Architecture (paper, "Network Inputs and Architecture"):
 * **Actor**: ``concat(GRU output, flattened proprio history)`` -> MLP -> mean of
   a diagonal Gaussian over the action dims; a learned, state-independent
   ``log_std`` parameter.
-* **Critics**: ``concat(GRU output, flattened proprio history, privileged)``
-  feeds two separate MLP trunks: a reward trunk with one output and a cost trunk
+* **Critics**: ``concat(GRU output, the last critic_proprio_frames frames of the
+  proprio history (0: all), privileged)`` feeds two separate MLP trunks: a reward trunk with one output and a cost trunk
   with one output head per cost (the cost heads share the cost trunk). The
   perception trunk is shared by actor and critics; with
   ``value_grad_to_perception=False`` the critic sees it through
@@ -121,6 +121,7 @@ class ActorCritic(nn.Module):
     init_log_std: float = 0.0
     value_grad_to_perception: bool = True
     remat_encoder: bool = False
+    critic_proprio_frames: int = 0  # latest proprio frames the critics see; 0: all
 
     @nn.compact
     def __call__(self, obs: Mapping[str, jax.Array], carry, first):
@@ -138,8 +139,8 @@ class ActorCritic(nn.Module):
           carry after the last step.
         """
         lead = jnp.shape(first)
-        proprio = obs["proprio"].astype(jnp.float32)
-        proprio = proprio.reshape(lead + (-1,))
+        proprio_hist = obs["proprio"].astype(jnp.float32)
+        proprio = proprio_hist.reshape(lead + (-1,))
         feats = [proprio]
         new_carry = {}
         if self.has_lidar:
@@ -169,7 +170,8 @@ class ActorCritic(nn.Module):
                              (self.action_size,))
         log_std = jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
 
-        critic_feats = list(feats)
+        k = int(self.critic_proprio_frames)
+        critic_feats = [proprio_hist[..., -k:, :].reshape(lead + (-1,))] if k > 0 else list(feats)
         if perception is not None:
             p = perception if self.value_grad_to_perception else jax.lax.stop_gradient(perception)
             critic_feats = [p] + critic_feats
@@ -275,6 +277,7 @@ def make_networks(observation_spec: Mapping[str, Any], action_size: int, num_cos
         init_log_std=float(g("init_log_std", 0.0)),
         value_grad_to_perception=bool(g("value_grad_to_perception", True)),
         remat_encoder=bool(g("remat_encoder", False)),
+        critic_proprio_frames=int(g("critic_proprio_frames", 0)),
     )
     return Networks(module=module, observation_spec=spec, action_size=int(action_size),
                     num_costs=int(num_costs))

@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# One device call of resumable training: resume runs/$NAME (from the warm machine's
+# copy, or from the carried parts in .carry/$NAME.tgz.*), train for $SECS seconds
+# (SIGTERM: the trainer finishes its step, checkpoints, exports the policy), then send
+# the run folder back as $OUT/$NAME.tgz.aa, .ab, ... (15 MiB parts).
+# Usage on the device: source .device/prelude.sh && NAME=p3o_cbf SECS=480 bash bench/gpu_train.sh [overrides]
+set -u
+OUT=${OUT:-/tmp/out}
+NAME=${NAME:-p3o_cbf}
+VARIANT=${VARIANT:-$NAME}
+SECS=${SECS:-480}
+RUN=runs/$NAME
+mkdir -p "$OUT" "$RUN"
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jaxcache}
+if [ ! -d "$RUN/checkpoints" ] && ls .carry/"$NAME".tgz.* >/dev/null 2>&1; then
+  cat .carry/"$NAME".tgz.* | tar xz -C "$RUN" && echo "restored $RUN from .carry"
+fi
+timeout -s TERM -k 90 "$SECS" python3 -m shc.train --config "configs/g1.py:$VARIANT" \
+  --workdir "$RUN" --config.train.checkpoint_every_minutes=2 \
+  --config.train.checkpoint_env_state=False --config.train.keep_checkpoints=1 \
+  --config.train.num_train_steps=100000 --config.train.log_every=5 "$@" 2>&1 \
+  | grep -v -i warp | tee -a "$OUT/train_$NAME.log"
+tar czf - -C "$RUN" . | split -b 15m - "$OUT/$NAME.tgz."
+ls -la "$OUT"
+if [ -n "${EVAL_TRIALS:-}" ]; then
+  t0=$(date +%s)
+  timeout -k 20 "${EVAL_SECS:-240}" python3 -m shc.evaluate --checkpoint "P3O-CBF=$RUN" \
+    --trials "$EVAL_TRIALS" --ablation-runs "${EVAL_ABLATION:-10}" --out /tmp/eval_out 2>&1 \
+    | grep -v -i warp | tee "$OUT/eval_$NAME.log"
+  echo "evaluation sweep wall time (compile included): $(( $(date +%s) - t0 )) s" \
+    | tee -a "$OUT/eval_$NAME.log"
+  tar czf "$OUT/eval_$NAME.tgz" -C /tmp/eval_out .
+fi
