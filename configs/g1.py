@@ -43,6 +43,7 @@ def _network(**kw) -> ml_collections.ConfigDict:
     n.value_grad_to_perception = True
     n.remat_encoder = True        # recompute point features in backprop (memory)
     n.critic_proprio_frames = 1   # critics: latest proprio frame + privileged (0: history)
+    n.encoder_chunk = 512         # LiDAR frames per encoder scan step (memory, see networks)
     n.update(kw)
     return n
 

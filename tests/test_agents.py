@@ -321,6 +321,33 @@ def test_masked_points_are_ignored(toy_nets):
     assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(g))
 
 
+def test_chunked_point_encoder_equals_one_chunk_with_padding():
+    """Encoding 3 frames per scan step (10 frames: 4 steps, 2 padded frames) gives the
+    outputs and parameter gradients of encoding all frames at once, and of the plain
+    PointEncoder math on the same parameters."""
+    kp, kx, km = jax.random.split(jax.random.PRNGKey(7), 3)
+    pts = jax.random.normal(kx, (2, 5, 6, 3))  # [T, B, N, 3]: 10 frames
+    mask = jax.random.bernoulli(km, 0.7, (2, 5, 6)).at[0, 1].set(False)
+    mk = lambda c: nets_lib.ChunkedPointEncoder((8, 4), 5, chunk=c)  # noqa: E731
+    params = mk(3).init(kp, pts, mask)
+    outs, grads = [], []
+    for c in (3, 0, 10, 64):
+        f = lambda p, c=c: mk(c).apply(p, pts, mask)  # noqa: E731
+        outs.append(f(params))
+        grads.append(jax.grad(lambda p, f=f: jnp.sum(jnp.sin(f(p))))(params))
+    plain = nets_lib.PointEncoder((8, 4), 5).apply(
+        {"params": params["params"]["chunks"]["enc"]}, pts, mask)
+    assert outs[0].shape == (2, 5, 5)
+    for o, g in zip(outs[1:], grads[1:]):
+        np.testing.assert_allclose(o, outs[0], atol=1e-6)
+        for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(grads[0])):
+            np.testing.assert_allclose(a, b, atol=1e-5)
+    np.testing.assert_allclose(plain, outs[0], atol=1e-6)
+    np.testing.assert_array_equal(outs[0][0, 1], nets_lib.PointEncoder((8, 4), 5).apply(
+        {"params": params["params"]["chunks"]["enc"]}, jnp.zeros((6, 3)),
+        jnp.zeros((6,), bool)))  # a frame without valid points pools to zeros
+
+
 def test_lidar_free_spec():
     env = ToyEnv({"lidar": False})
     assert "lidar" not in env.observation_spec

@@ -6,7 +6,8 @@ Architecture (paper, "Network Inputs and Architecture"):
   a PointNet-style encoder applied per frame -- a shared MLP over the points,
   then masked max- and mean-pooling over the valid points (``"lidar_mask"``;
   a frame without valid points pools to zeros), then a dense layer to a
-  ``lidar_embed``-d (64) embedding -- followed by a GRU (``gru_size``, ~128)
+  ``lidar_embed``-d (64) embedding (frames are encoded ``encoder_chunk`` at a time
+  in a rematerialized scan: the per-point features never exist for a whole batch) -- followed by a GRU (``gru_size``, ~128)
   that runs across env steps. The GRU carry is reset to zeros at every step
   whose ``first`` flag is set (the first observation of an episode).
 * **Actor**: ``concat(GRU output, flattened proprio history)`` -> MLP -> mean of
@@ -60,6 +61,54 @@ class MLP(nn.Module):
             x = act(nn.Dense(w, name=f"hidden_{i}")(x))
         init = nn.initializers.variance_scaling(self.out_scale ** 2, "fan_in", "truncated_normal")
         return nn.Dense(self.out, kernel_init=init, name="out")(x)
+
+
+class _ChunkStep(nn.Module):
+    """Scan body: encode one chunk of frames (for :class:`ChunkedPointEncoder`)."""
+    hidden: Sequence[int]
+    embed: int
+    activation: str = "elu"
+
+    @nn.compact
+    def __call__(self, carry, xs):
+        pts, mask = xs
+        return carry, PointEncoder(self.hidden, self.embed, self.activation, name="enc")(pts, mask)
+
+
+class ChunkedPointEncoder(nn.Module):
+    """:class:`PointEncoder` over ``chunk`` frames at a time (``lax.scan``, rematerialized).
+
+    The per-point features of all frames of a minibatch do not fit a GPU
+    (24 steps x 1,024 envs x 4,000 points x 192 features is 75 GB in f32); encoding
+    ``chunk`` frames per scan step, with each step recomputed in backprop, keeps the
+    activation memory at one chunk's. Same math and same parameters as
+    :class:`PointEncoder` (its parameters live under ``enc``).
+    """
+    hidden: Sequence[int]
+    embed: int
+    activation: str = "elu"
+    chunk: int = 1024  # frames per scan step; <= 0: all frames in one step
+    remat: bool = True
+
+    @nn.compact
+    def __call__(self, points, mask):
+        lead = points.shape[:-2]
+        n = points.shape[-2]
+        s = int(np.prod(lead)) if lead else 1
+        c = s if int(self.chunk) <= 0 else max(1, min(int(self.chunk), s))
+        k = -(-s // c)
+        pad = k * c - s
+        pts = points.reshape((s, n, points.shape[-1]))
+        msk = mask.reshape((s, n))
+        if pad:
+            pts = jnp.concatenate([pts, jnp.zeros((pad,) + pts.shape[1:], pts.dtype)])
+            msk = jnp.concatenate([msk, jnp.zeros((pad, n), msk.dtype)])
+        body = nn.remat(_ChunkStep, prevent_cse=False) if self.remat else _ChunkStep
+        scan = nn.scan(body, variable_broadcast="params", split_rngs={"params": False},
+                       in_axes=0, out_axes=0, length=k)
+        _, emb = scan(self.hidden, self.embed, self.activation, name="chunks")(
+            None, (pts.reshape((k, c) + pts.shape[1:]), msk.reshape((k, c, n))))
+        return emb.reshape((k * c, -1))[:s].reshape(lead + (-1,))
 
 
 class PointEncoder(nn.Module):
@@ -122,6 +171,7 @@ class ActorCritic(nn.Module):
     value_grad_to_perception: bool = True
     remat_encoder: bool = False
     critic_proprio_frames: int = 0  # latest proprio frames the critics see; 0: all
+    encoder_chunk: int = 1024  # LiDAR frames encoded per scan step (memory); <= 0: all
 
     @nn.compact
     def __call__(self, obs: Mapping[str, jax.Array], carry, first):
@@ -144,11 +194,12 @@ class ActorCritic(nn.Module):
         feats = [proprio]
         new_carry = {}
         if self.has_lidar:
-            enc_cls = nn.remat(PointEncoder) if self.remat_encoder else PointEncoder
             pts = obs["lidar"]
             mask = obs.get("lidar_mask", jnp.ones(pts.shape[:-1], bool))
-            emb = enc_cls(tuple(self.point_hidden), self.lidar_embed, self.activation,
-                          name="point_encoder")(pts, mask)
+            emb = ChunkedPointEncoder(tuple(self.point_hidden), self.lidar_embed,
+                                      self.activation, chunk=int(self.encoder_chunk),
+                                      remat=bool(self.remat_encoder),
+                                      name="point_encoder")(pts, mask)
             first = jnp.asarray(first)
             if lead[0] == 1:
                 # Single step (rollout, deployment): no scan; same parameter tree.
@@ -278,6 +329,7 @@ def make_networks(observation_spec: Mapping[str, Any], action_size: int, num_cos
         value_grad_to_perception=bool(g("value_grad_to_perception", True)),
         remat_encoder=bool(g("remat_encoder", False)),
         critic_proprio_frames=int(g("critic_proprio_frames", 0)),
+        encoder_chunk=int(g("encoder_chunk", 1024)),
     )
     return Networks(module=module, observation_spec=spec, action_size=int(action_size),
                     num_costs=int(num_costs))

@@ -175,7 +175,7 @@ def build_onnx_model(module, observation_spec: Mapping, params: Mapping, normali
         outputs.append(g.h.make_tensor_value_info("gru_state_out", TensorProto.FLOAT,
                                                   ["batch", G]))
         # 2. PointNet encoder with masked pooling.
-        enc = p["point_encoder"]
+        enc = p["point_encoder"]["chunks"]["enc"]
         h = "lidar"
         for i in range(len(module.point_hidden)):
             h = g.act(g.dense(h, enc[f"point_{i}"], f"point_{i}"), act)
