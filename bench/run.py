@@ -130,15 +130,14 @@ def bench_env(env, n, steps, repeats, name):
 
 def _g1_train_config(variant, n, rays):
     from configs import g1 as g1_configs
-    from shc.lidar import sensor
     cfg = g1_configs.get_config(variant)
     with cfg.unlocked():
         cfg.train.num_envs = n
-        if rays:
-            lc = sensor.default_config()
-            lc.enabled = True
+        if rays:  # keep the config's grouping (n_rays / obs_points rays per point)
+            lc = cfg.env.lidar
+            group = int(lc.n_rays) // int(lc.obs_points) if int(lc.obs_points) else 1
             lc.n_rays = rays
-            cfg.env.lidar = lc
+            lc.obs_points = rays // group if rays % group == 0 else 0
         else:
             cfg.env.lidar.enabled = False
     return cfg

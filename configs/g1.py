@@ -33,7 +33,7 @@ G1_COSTS = ("cbf", "distance", "joint_limit", "self_collision")
 
 def _network(**kw) -> ml_collections.ConfigDict:
     n = ml_collections.ConfigDict()
-    n.point_hidden = (64, 128)    # PointNet shared MLP widths
+    n.point_hidden = (32, 64)     # PointNet shared MLP widths (BENCHMARKS.md: the cost)
     n.lidar_embed = 64            # LiDAR embedding (paper: 64-d)
     n.gru_size = 128
     n.actor_hidden = (512, 256, 128)
@@ -111,9 +111,11 @@ def _g1_env(costs, comfort: bool, shaping: bool) -> ml_collections.ConfigDict:
     env = nav.default_config()
     with env.unlocked():
         env.kind = "g1"
-        # The actor sees the Mid-360 point cloud (4,000 rays per 20 ms step).
+        # The actor sees the Mid-360 point cloud: 4,000 rays per 20 ms step, of which the
+        # nearest return of every 4 consecutive rays (1,000 points; BENCHMARKS.md says why).
         env.lidar = sensor.default_config()
         env.lidar.enabled = True
+        env.lidar.obs_points = 1000
         env.costs = tuple(costs)
         env.comfort_rewards = bool(comfort)
         env.reward_shaping = bool(shaping)
@@ -163,5 +165,6 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
             c.train = _train(num_envs=4, unroll_length=4, num_train_steps=3, log_every=1,
                              checkpoint_every_minutes=1.0)
             c.env.lidar.n_rays = 128
+            c.env.lidar.obs_points = 32
     c.lock()
     return c

@@ -557,6 +557,31 @@ def test_mount_perturbation(jit_scan, sensor_dirs):
   assert np.asarray(m2).sum() > 100 and np.allclose(world[:, 0], 3.0, atol=1e-4)
 
 
+def test_nearest_per_group_hand_example_and_numpy_twin():
+    from shc.deploy import lidar_np
+    from shc.lidar import sensor
+
+    pts = np.array([[3, 0, 0], [1, 0, 0], [0, 2, 0], [0, 0, 0],     # group 0: nearest is row 1
+                    [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0],     # group 1: nothing valid
+                    [0, 0, 0.5], [0, 0, 0], [-4, 0, 0], [0, 0, 9]],  # group 2: row 8 (row 9
+                   np.float32)                                      # is invalid, not nearest)
+    mask = np.array([1, 1, 1, 0, 0, 0, 0, 0, 1, 0, 1, 1], bool)
+    want_p = np.array([[1, 0, 0], [0, 0, 0], [0, 0, 0.5]], np.float32)
+    want_m = np.array([True, False, True])
+    p_j, m_j = jax.jit(sensor.nearest_per_group, static_argnums=2)(pts, mask, 3)
+    p_n, m_n = lidar_np.nearest_per_group(pts, mask, 3)
+    for p_, m_ in ((p_j, m_j), (p_n, m_n)):
+        np.testing.assert_array_equal(np.asarray(p_), want_p)
+        np.testing.assert_array_equal(np.asarray(m_), want_m)
+    same_p, same_m = sensor.nearest_per_group(jnp.asarray(pts), jnp.asarray(mask), 12)
+    np.testing.assert_array_equal(same_p, pts)
+    for bad in (5, 0):
+        with pytest.raises(ValueError, match="obs_points"):
+            sensor.nearest_per_group(jnp.asarray(pts), jnp.asarray(mask), bad)
+        with pytest.raises(ValueError, match="obs_points"):
+            lidar_np.nearest_per_group(pts, mask, bad)
+
+
 def test_config_roundtrip():
   cfg = lidar.default_config()
   assert cfg.n_rays == 4000 and cfg.pattern == "mid360"

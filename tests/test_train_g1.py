@@ -11,7 +11,8 @@ from shc.envs import nav
 def test_g1_smoke_train_step_runs_twice_with_lidar_and_curriculum():
     cfg = g1_configs.get_config("smoke")
     env = nav.NavEnv(cfg.env)
-    assert env.observation_spec["lidar"][0] == (cfg.env.lidar.n_rays, 3)
+    assert env.observation_spec["lidar"][0] == (cfg.env.lidar.obs_points, 3)
+    assert cfg.env.lidar.n_rays == 4 * cfg.env.lidar.obs_points  # nearest of every 4 rays
     learner = learner_lib.make_learner(env, cfg)
     state = learner.init(jax.random.PRNGKey(0))
     n = cfg.train.num_envs

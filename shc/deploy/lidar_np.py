@@ -174,3 +174,17 @@ class MjLidar:
             mask &= rng.uniform(size=mask.shape) >= params.dropout
         pts = np.where(mask[:, None], np.where(mask, r, 0.0)[:, None] * dirs_sensor, 0.0)
         return pts.astype(np.float32), mask
+
+
+def nearest_per_group(points: np.ndarray, mask: np.ndarray, n_out: int):
+    """NumPy twin of :func:`shc.lidar.sensor.nearest_per_group`."""
+    n = points.shape[-2]
+    if n_out <= 0 or n % n_out:
+        raise ValueError(f"lidar.obs_points={n_out} must be positive and divide n_rays={n}")
+    if n_out == n:
+        return points, mask
+    g = n // n_out
+    r = np.where(mask, np.linalg.norm(points, axis=-1), np.inf).reshape(n_out, g)
+    i = np.argmin(r, axis=-1)
+    pts = np.take_along_axis(points.reshape(n_out, g, 3), i[:, None, None], axis=1)[:, 0]
+    return pts.astype(np.float32), np.any(mask.reshape(n_out, g), axis=-1)

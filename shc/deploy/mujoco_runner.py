@@ -223,7 +223,8 @@ class MujocoRunner:
         self.lidar_noise = False
         if self.has_lidar:
             lm = meta["lidar"]
-            n = int(self.policy.observation_shapes["lidar"][0])
+            self.obs_points = int(self.policy.observation_shapes["lidar"][0])
+            n = int(lm["sensor"].get("n_rays", self.obs_points))
             self.pattern = lidar_np.ScanPattern.from_config(lm["sensor"], n)
             self.sensor = lidar_np.SensorModel.from_config(lm["sensor"])
             if not lidar_noise:
@@ -299,6 +300,7 @@ class MujocoRunner:
             dirs = self.pattern.directions(self.lidar_index)
             rng = self.rng if self.lidar_noise else None
             pts, mask = self.lidar.scan(d, dirs, self.sensor, rng=rng, mount=self.mount)
+            pts, mask = lidar_np.nearest_per_group(pts, mask, self.obs_points)
             self.lidar_index = self.pattern.advance(self.lidar_index)
             obs["lidar"], obs["lidar_mask"] = pts, mask
         return obs

@@ -358,15 +358,23 @@ def describe(meta: Mapping, networks, obs_clip: float, with_robot: bool = True) 
         from shc.lidar import sensor
         lcfg = sensor.default_config().to_dict()
         lcfg.update({k: v for k, v in dict(env.get("lidar", {})).items() if k != "enabled"})
-        if int(lcfg["n_rays"]) != int(N):
+        obs_pts = int(lcfg.get("obs_points", 0) or 0)
+        if obs_pts:
+            if obs_pts != int(N):
+                raise ValueError(f"env.lidar.obs_points={obs_pts} but the policy's lidar input "
+                                 f"has {N} points")
+        elif int(lcfg["n_rays"]) != int(N):
             lcfg["n_rays_config"] = lcfg["n_rays"]
-        lcfg["n_rays"] = int(N)
+            lcfg["n_rays"] = int(N)
         d["lidar"] = {
             "site": robot_lib.LIDAR_SITE, "parent_body": "torso_link",
             "mount_pos": list(robot_lib.LIDAR_MOUNT_POS),
             "mount_rpy": [float(v) for v in robot_lib.LIDAR_MOUNT_RPY],
             "mount_quat_wxyz": [float(v) for v in robot_lib.rpy_to_quat(*robot_lib.LIDAR_MOUNT_RPY)],
-            "pattern": lcfg["pattern"], "n_rays": int(N),
+            "pattern": lcfg["pattern"], "n_rays": int(lcfg["n_rays"]), "obs_points": int(N),
+            "grouping": ("each step casts n_rays rays; the policy input keeps, of every "
+                         "n_rays / obs_points consecutive rays, the valid return of least "
+                         "range (a group without one: zero point, mask False)"),
             "window": "step k fires rows (k * n_rays) mod T ... of the pattern table "
                       "(T = 800000 for mid360; mujoco_lidar/scan_mode/mid360.npy: azimuth, "
                       "elevation in radians); k = 0 at the episode start",

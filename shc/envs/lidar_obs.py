@@ -2,7 +2,9 @@
 
 Each control step casts the next ``n_rays`` rays of the scan pattern's rolling
 window from the ``lidar`` site against the active obstacles and the ground plane
-(:mod:`shc.lidar`). The robot's own body is self-filtered by construction (it is
+(:mod:`shc.lidar`); with ``obs_points`` set, the observation keeps the nearest return
+of each group of ``n_rays / obs_points`` consecutive rays
+(:func:`shc.lidar.sensor.nearest_per_group`). The robot's own body is self-filtered by construction (it is
 not in the cast set); with ``self_occlusion=True`` its collision geoms (except
 the torso/head that carry the sensor) block rays without returning points.
 """
@@ -45,11 +47,16 @@ class LidarObs:
             raise ValueError(f"unknown env.lidar key(s) {sorted(unknown)}")
         self.cfg = cfg
         self.n = int(cfg.n_rays)
+        self.n_obs = int(cfg.get("obs_points", 0)) or self.n
+        if self.n_obs <= 0 or self.n % self.n_obs:
+            raise ValueError(f"env.lidar.obs_points={cfg.get('obs_points')} must divide "
+                             f"env.lidar.n_rays={self.n} (0: all rays)")
         self.pattern = sensor.pattern_from_config(cfg)
         self.site = env.info.lidar_site_id
         kinds = env.slot_kinds
         self.static_types = tuple([int(mujoco.mjtGeom.mjGEOM_PLANE)] + [_MJ_CODE[k] for k in kinds])
-        self.spec = {"lidar": ((self.n, 3), jnp.float32), "lidar_mask": ((self.n,), jnp.bool_)}
+        self.spec = {"lidar": ((self.n_obs, 3), jnp.float32),
+                     "lidar_mask": ((self.n_obs,), jnp.bool_)}
         m = env.mj_model
         self.occluder_ids = None
         if cfg.get("self_occlusion", False):
@@ -82,5 +89,6 @@ class LidarObs:
         pts, mask = sensor.scan(params, jax.random.fold_in(key, 7), g, pos, mat, dirs,
                                 occluders=occ, mount=info.lidar_mount,
                                 static_types=self.static_types)
+        pts, mask = sensor.nearest_per_group(pts, mask, self.n_obs)
         nxt = pattern_lib.advance(self.pattern, info.lidar_index, self.n)
         return {"lidar": pts, "lidar_mask": mask}, info.replace(lidar_index=nxt)

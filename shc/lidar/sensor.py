@@ -177,6 +177,30 @@ def scan(
   return points, mask
 
 
+def nearest_per_group(points: jax.Array, mask: jax.Array, n_out: int):
+  """Keep the nearest valid return of each group of ``N / n_out`` consecutive rays.
+
+  Args:
+    points: f32 [N, 3] sensor-frame points (zeros where invalid), as from :func:`scan`.
+    mask: bool [N].
+    n_out: points kept; must divide ``N``. ``n_out == N`` returns the input.
+  Returns:
+    ``points [n_out, 3]`` and ``mask [n_out]`` (a group without a valid return is
+    invalid, with a zero point). The nearest return is what matters for safety; the
+    consecutive rays of a group are neighbours in the scan pattern.
+  """
+  n = points.shape[-2]
+  if n_out <= 0 or n % n_out:
+    raise ValueError(f"lidar.obs_points={n_out} must be positive and divide n_rays={n}")
+  if n_out == n:
+    return points, mask
+  g = n // n_out
+  r = jnp.where(mask, jnp.linalg.norm(points, axis=-1), jnp.inf).reshape(n_out, g)
+  i = jnp.argmin(r, axis=-1)
+  pts = jnp.take_along_axis(points.reshape(n_out, g, 3), i[:, None, None], axis=1)[:, 0]
+  return pts, jnp.any(mask.reshape(n_out, g), axis=-1)
+
+
 def scan_batch(params, keys, geoms, sensor_pos, sensor_mat, dirs_sensor, occluders=None, mount=None,
                method: str = "dense", static_types=None):
   """``scan`` vmapped over a leading env axis of everything but ``params`` (shared) and
@@ -199,6 +223,7 @@ def default_config() -> ml_collections.ConfigDict:
   """Default LiDAR configuration (angles in DEGREES here, converted by ``params_from_config``)."""
   cfg = ml_collections.ConfigDict()
   cfg.n_rays = 4000  # rays per 20 ms policy step (real Mid-360: ~200k pts/s -> ~4000)
+  cfg.obs_points = 0  # points the policy sees: nearest return per n_rays/obs_points rays (0: all)
   cfg.pattern = "mid360"  # 'mid360' | 'grid'
   cfg.grid_n_azimuth = 80
   cfg.grid_n_elevation = 50
