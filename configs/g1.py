@@ -98,6 +98,9 @@ def _train(**kw) -> ml_collections.ConfigDict:
     t.keep_checkpoints = 3
     t.checkpoint_env_state = True  # False: small checkpoints, envs re-reset on resume
     t.export_policy = True        # write <workdir>/policy at the end
+    t.num_devices = 0             # devices of the data-parallel mesh (0: all, of all hosts);
+                                  # num_envs is global and must divide by num_devices *
+                                  # agent.num_minibatches
     t.update(kw)
     return t
 

@@ -33,6 +33,12 @@
   trial's numbers) and ``trajectories_<scenario>.png`` (top-down paths of all
   policies on the same layouts, obstacles drawn as footprints: the paper's Fig. 3).
 
+* Devices: the trial axis is split over a 1D mesh of this process's devices
+  (``--num-devices``, 0 = all; :mod:`shc.parallel`), the same way training splits
+  its envs: the trial count is padded to a multiple of the device count (copies of
+  the first trial, dropped from the results), policy and env parameters are
+  replicated. Results do not depend on the device count.
+
 The sweep core (:func:`make_mjx_sweep`, :func:`make_kinematic_sweep`,
 :func:`evaluate`) takes any ``(policy_fn, params, init_carry)`` triple with
 ``policy_fn(params, carry, obs) -> (action, carry)``.
@@ -55,6 +61,7 @@ import ml_collections
 import numpy as np
 
 from shc import metrics as metrics_lib
+from shc import parallel
 from shc import scripted
 from shc.envs import obstacles as obs_lib
 from shc.envs import scenarios as scen
@@ -181,23 +188,56 @@ def mjx_rollout(env, env_params, policy_fn, policy_params, init_carry, layout, k
     return metrics_lib.Trajectory(start_xy=layout.start[:2], **rec)
 
 
-def make_mjx_sweep(env, policy_fn: Callable, num_steps: int) -> Callable:
+def sharded_vmap(one: Callable, in_axes: Sequence, mesh=None) -> Callable:
+    """``jax.jit(jax.vmap(one, in_axes))`` with the batch (trial) axis split over ``mesh``
+    (default: all devices of this process). ``in_axes`` entries are 0 (batched) or None
+    (shared, replicated). The returned function pads the batch to a multiple of the
+    device count with copies of its first entry and returns results for the original
+    entries only; ``.jitted`` is the underlying jitted function."""
+    if any(a not in (0, None) for a in in_axes):
+        raise ValueError(f"in_axes={in_axes}: only 0 (batched) or None (shared)")
+    if mesh is None:
+        mesh = parallel.make_mesh(0, jax.local_devices())
+    d = parallel.mesh_size(mesh)
+    rep, dat = parallel.replicated(mesh), parallel.data_sharding(mesh)
+    shard = tuple(dat if a == 0 else rep for a in in_axes)
+    fn = jax.jit(jax.vmap(one, in_axes=tuple(in_axes)), in_shardings=shard, out_shardings=dat)
+
+    def call(*args):
+        if len(args) != len(in_axes):
+            raise TypeError(f"expected {len(in_axes)} arguments, got {len(args)}")
+        batched = [a for a, ax in zip(args, in_axes) if ax == 0]
+        padded, n = parallel.pad_leading(batched, d)
+        it = iter(padded)
+        full = [next(it) if ax == 0 else a for a, ax in zip(args, in_axes)]
+        out = fn(*parallel.put(full, list(shard)))
+        if jax.tree.leaves(out) and jax.tree.leaves(out)[0].shape[0] != n:
+            out = jax.tree.map(lambda x: x[:n], out)
+        return out
+
+    call.jitted = fn
+    call.mesh = mesh
+    return call
+
+
+def make_mjx_sweep(env, policy_fn: Callable, num_steps: int, mesh=None) -> Callable:
     """``sweep(env_params, policy_params, init_carry, layouts, keys, limits) ->
     (Trajectory [N, T], metrics {name: [N]})``, jitted; layouts/keys/limits carry the
-    trial axis N."""
+    trial axis N, split over ``mesh`` (see :func:`sharded_vmap`)."""
 
     def one(env_params, policy_params, init_carry, layout, key, limit):
         traj = mjx_rollout(env, env_params, policy_fn, policy_params, init_carry, layout, key,
                            limit, num_steps)
         return traj, metrics_lib.trajectory_metrics(traj, env.cfg.ctrl_dt)
 
-    return jax.jit(jax.vmap(one, in_axes=(None, None, None, 0, 0, 0)))
+    return sharded_vmap(one, (None, None, None, 0, 0, 0), mesh)
 
 
 def make_kinematic_sweep(planner: str, planner_cfg, num_steps: int, *, dt: float,
-                         axis_z=(0.0, 1.3), goal_radius: float = 0.5) -> Callable:
+                         axis_z=(0.0, 1.3), goal_radius: float = 0.5, mesh=None) -> Callable:
     """``sweep(layouts, limits, speed) -> (Trajectory [N, T], metrics {name: [N]})``,
-    jitted, for a scripted planner (:mod:`shc.scripted`)."""
+    jitted, for a scripted planner (:mod:`shc.scripted`); the trials are split over
+    ``mesh`` (see :func:`sharded_vmap`)."""
     if planner not in scripted.PLANNERS:
         raise ValueError(f"unknown scripted planner {planner!r}; known: "
                          f"{', '.join(scripted.PLANNERS)}")
@@ -208,7 +248,7 @@ def make_kinematic_sweep(planner: str, planner_cfg, num_steps: int, *, dt: float
                                           speed=speed, axis_z=axis_z, goal_radius=goal_radius)
         return traj, metrics_lib.trajectory_metrics(traj, dt)
 
-    return jax.jit(jax.vmap(one, in_axes=(0, 0, None)))
+    return sharded_vmap(one, (0, 0, None), mesh)
 
 
 # ------------------------------------------------------------------------- policies
@@ -285,13 +325,14 @@ def make_batch(scenarios: Sequence[str], trials: int, ablation_runs: int, seed: 
 
 
 def run_policy(policy: Policy, batch: Batch, *, goal_speed: float, env_cfg,
-               log=print) -> tuple[metrics_lib.Trajectory, dict]:
-    """Rolls out every trial of ``batch`` for one policy (one jitted call)."""
+               log=print, mesh=None) -> tuple[metrics_lib.Trajectory, dict]:
+    """Rolls out every trial of ``batch`` for one policy (one jitted call, the trials
+    split over ``mesh``; default: all devices of this process)."""
     t0 = time.time()
     if policy.kind == "scripted":
         sweep = make_kinematic_sweep(policy.planner, policy.planner_cfg, batch.num_steps,
                                      dt=float(env_cfg.ctrl_dt), axis_z=tuple(env_cfg.axis_z),
-                                     goal_radius=float(env_cfg.goal_radius))
+                                     goal_radius=float(env_cfg.goal_radius), mesh=mesh)
         traj, m = sweep(batch.layouts, jnp.asarray(batch.limits), jnp.float32(goal_speed))
     elif policy.kind == "mjx":
         from shc.envs import nav
@@ -301,14 +342,14 @@ def run_policy(policy: Policy, batch: Batch, *, goal_speed: float, env_cfg,
             raise ValueError(f"policy {policy.name}: its env has obstacle slots "
                              f"{tuple(policy.env_cfg.slots)}, the sweep's layouts were built "
                              f"for {tuple(env_cfg.slots)}")
-        sweep = make_mjx_sweep(env, policy.policy_fn, batch.num_steps)
+        sweep = make_mjx_sweep(env, policy.policy_fn, batch.num_steps, mesh=mesh)
         traj, m = sweep(eval_params(env, goal_speed), policy.params, policy.init_carry,
                         batch.layouts, batch.keys, jnp.asarray(batch.limits))
     else:
         raise ValueError(f"unknown policy kind {policy.kind!r}")
     traj, m = jax.device_get((traj, m))
     log(f"[eval] {policy.name}: {len(batch.limits)} trials x {batch.num_steps} steps "
-        f"in {time.time() - t0:.1f} s")
+        f"on {parallel.mesh_size(sweep.mesh)} device(s) in {time.time() - t0:.1f} s")
     return traj, m
 
 
@@ -354,8 +395,9 @@ def _index(tree, i):
 def evaluate(policies: Sequence[Policy], scenarios: Sequence[str], *, trials: int = 30,
              ablation_runs: int = 10, seed: int = 0, max_steps: int | None = None,
              goal_speed: float = DEFAULT_GOAL_SPEED, env_cfg=None, out_dir: str | None = None,
-             plot_trials: int = 4, log=print) -> dict:
-    """Runs every policy on the same layouts; returns (and writes) the results dict."""
+             plot_trials: int = 4, log=print, num_devices: int = 0) -> dict:
+    """Runs every policy on the same layouts; returns (and writes) the results dict.
+    The trials are split over ``num_devices`` devices of this process (0 = all)."""
     for s in scenarios:
         if s not in scen.SCENARIOS:
             raise ValueError(f"unknown scenario {s!r}; known scenarios: "
@@ -368,6 +410,7 @@ def evaluate(policies: Sequence[Policy], scenarios: Sequence[str], *, trials: in
     if env_cfg is None:
         mjx = [p for p in policies if p.kind == "mjx"]
         env_cfg = mjx[0].env_cfg if mjx else default_env_config()
+    mesh = parallel.make_mesh(num_devices, jax.local_devices())
     slot_kinds = slot_kinds_of(env_cfg)
     batch = make_batch(scenarios, trials, ablation_runs, seed, slot_kinds,
                        float(env_cfg.ctrl_dt), max_steps)
@@ -375,7 +418,8 @@ def evaluate(policies: Sequence[Policy], scenarios: Sequence[str], *, trials: in
 
     results, trajs = {}, {}
     for p in policies:
-        traj, m = run_policy(p, batch, goal_speed=goal_speed, env_cfg=env_cfg, log=log)
+        traj, m = run_policy(p, batch, goal_speed=goal_speed, env_cfg=env_cfg, log=log,
+                             mesh=mesh)
         trajs[p.name] = traj
         per = {}
         for s in scenarios:
@@ -592,6 +636,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="step limit of every scenario (default: each scenario's time limit)")
     ap.add_argument("--goal-speed", type=float, default=DEFAULT_GOAL_SPEED)
     ap.add_argument("--plot-trials", type=int, default=4)
+    ap.add_argument("--num-devices", type=int, default=0,
+                    help="devices to split the trials over (default 0: all of this process)")
     return ap
 
 
@@ -609,7 +655,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
                          "--policy scripted")
     out = evaluate(policies, scenarios, trials=args.trials, ablation_runs=args.ablation_runs,
                    seed=args.seed, max_steps=args.max_steps, goal_speed=args.goal_speed,
-                   out_dir=args.out, plot_trials=args.plot_trials)
+                   out_dir=args.out, plot_trials=args.plot_trials,
+                   num_devices=args.num_devices)
     print(out["markdown"])
     print(f"wrote {os.path.join(args.out, 'results.json')}, "
           f"{os.path.join(args.out, 'results.md')} and {len(out.get('plots', []))} plot(s)")

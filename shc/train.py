@@ -20,6 +20,16 @@
 * ``train.eval_hook = "module:factory"``: ``factory(env, cfg, learner)`` returns
   ``hook(state, step) -> dict[str, float]``, called every ``train.eval_every`` steps
   (results go to TensorBoard under ``eval/``). Empty: no evaluation.
+* Devices: the step runs data-parallel over ``train.num_devices`` devices (0 = all;
+  see :mod:`shc.parallel` and the learner's "Devices" section); ``train.num_envs`` is
+  the global env count.
+* Multi-host: start the same command once per host with ``SHC_COORDINATOR``,
+  ``SHC_NUM_PROCESSES``, ``SHC_PROCESS_ID`` (or ``SHC_DISTRIBUTED=auto``) set;
+  :func:`main` calls ``jax.distributed.initialize`` first. Every process runs the
+  loop; only process 0 writes ``config.json``, logs, TensorBoard, checkpoints (see
+  :mod:`shc.agents.checkpoint`) and the export. The workdir must be on a file system
+  every process can read (resume reads the checkpoint on every process). Checkpoint
+  and stop decisions (timer, SIGTERM on any process) are agreed across processes.
 """
 
 from __future__ import annotations
@@ -34,6 +44,8 @@ import time
 from typing import Any, Callable
 
 import jax
+
+from shc import parallel
 
 
 def make_env(env_cfg):
@@ -124,25 +136,36 @@ def threading_is_main() -> bool:
 
 
 def train(cfg, workdir: str, log: Callable[[str], None] = print):
-    """Run (or resume) training in ``workdir``; returns the final TrainState."""
+    """Run (or resume) training in ``workdir``; returns the final TrainState.
+
+    Multi-process (after ``jax.distributed.initialize``): every process calls it; only
+    process 0 logs and writes files."""
     from shc.agents import checkpoint as ckpt_lib
     from shc.agents.learner import make_learner
 
     t = cfg.train
+    main_proc = parallel.is_main_process()
+    if not main_proc:
+        log = lambda s: None  # noqa: E731 - process 0 reports for everyone
     workdir = os.path.abspath(workdir)
-    os.makedirs(workdir, exist_ok=True)
-    ckpt_lib._atomic_write(os.path.join(workdir, "config.json"),
-                           json.dumps(ckpt_lib.config_to_dict(cfg), indent=2).encode())
+    if main_proc:
+        os.makedirs(workdir, exist_ok=True)
+        ckpt_lib._atomic_write(os.path.join(workdir, "config.json"),
+                               json.dumps(ckpt_lib.config_to_dict(cfg), indent=2).encode())
+    parallel.sync("shc_train_workdir")
     env = make_env(cfg.env)
     learner = make_learner(env, cfg)
     B, T = int(t.num_envs), int(t.unroll_length)
+    D = learner.num_devices
+    log(f"devices: {D} x {jax.devices()[0].platform} ({jax.process_count()} process(es)), "
+        f"{B} envs = {B // D} per device")
     ckpt = ckpt_lib.Checkpointer(os.path.join(workdir, "checkpoints"),
                                  max_to_keep=int(t.keep_checkpoints),
                                  include_env_state=bool(t.checkpoint_env_state))
     key = jax.random.PRNGKey(int(t.seed))
     if ckpt.latest_step() is not None:
         template = jax.eval_shape(learner.init, key)
-        state = ckpt.restore(template, cfg, learner.spec)
+        state = ckpt.restore(template, cfg, learner.spec, shardings=learner.state_shardings)
         if state.rollout is None:
             k = jax.random.fold_in(state.rng, 0x5E5E7)  # does not advance state.rng
             state = state.replace(rollout=learner.init_rollout(k, state.curriculum))
@@ -155,9 +178,12 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
         log(f"initialized {cfg.get('variant', '')} run: {B} envs x {T} steps, "
             f"algo {cfg.agent.algo}, costs {learner.cost_names}")
 
-    from tensorboardX import SummaryWriter
+    if main_proc:
+        from tensorboardX import SummaryWriter
 
-    writer = SummaryWriter(os.path.join(workdir, "tb"))
+        writer = SummaryWriter(os.path.join(workdir, "tb"))
+    else:
+        writer = _NullWriter()
     eval_hook = make_eval_hook(cfg, env, learner)
     total = int(t.num_train_steps)
     step = int(state.train_steps)
@@ -170,7 +196,8 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
     win_t, win_step = time.time(), step
     t_start = time.time()
     with _StopFlag() as stop:
-        while step < total and stop.signum is None:
+        stopped = False
+        while step < total and not stopped:
             state, metrics = learner.train_step(state)
             step += 1
             if step == start_step + 1:
@@ -180,7 +207,7 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
                     + ("" if mem is None else f", peak device memory {mem:.2f} GiB"))
                 win_t, win_step = time.time(), step
             if step % log_every == 0 or step == total:
-                m = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                m = {k: float(v) for k, v in parallel.to_host(metrics).items()}
                 now = time.time()
                 dt = max(now - win_t, 1e-9)
                 sps = (step - win_step) * B * T / dt if step > win_step else float("nan")
@@ -201,26 +228,46 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
                 for k, v in (eval_hook(state, step) or {}).items():
                     writer.add_scalar(f"eval/{k}", float(v), step)
                 writer.flush()
-            if time.time() - last_ckpt_t >= ckpt_every_s:
+            # Decisions agreed by all processes (saving is collective): a signal on any
+            # process stops every process; the timer of any process triggers a save.
+            stopped, save_now = parallel.any_process(stop.signum is not None,
+                                                     time.time() - last_ckpt_t >= ckpt_every_s)
+            if save_now and not stopped:
                 ckpt.save(step, state, cfg, learner.spec)
                 last_ckpt_t, last_saved = time.time(), step
                 log(f"checkpoint at step {step}")
-        if stop.signum is not None:
-            log(f"received signal {stop.signum}: writing a checkpoint and stopping")
+        if stopped:
+            why = (f"signal {stop.signum}" if stop.signum is not None
+                   else "a signal on another process")
+            log(f"received {why}: writing a checkpoint and stopping")
         if last_saved != step:
             ckpt.save(step, state, cfg, learner.spec)
             log(f"checkpoint at step {step}")
-    if bool(t.get("export_policy", True)):
+    if bool(t.get("export_policy", True)) and main_proc:
         ckpt_lib.export_policy(os.path.join(workdir, "policy"), state.params, state.normalizer,
                                cfg, learner.spec)
     writer.close()
     return state
 
 
+class _NullWriter:
+    """TensorBoard stand-in on processes other than 0."""
+
+    def add_scalar(self, *args, **kwargs):
+        pass
+
+    def flush(self):
+        pass
+
+    def close(self):
+        pass
+
+
 def main(argv):
     del argv
     from absl import flags, logging
 
+    parallel.initialize_distributed()  # before anything touches a device
     logging.set_verbosity(logging.WARNING)  # orbax logs every file operation at INFO
 
     cfg = flags.FLAGS.config
@@ -241,5 +288,6 @@ def _define_flags():
 if __name__ == "__main__":
     from absl import app
 
+    parallel.initialize_distributed()  # before the config file (and anything else) runs
     _define_flags()
     app.run(main)

@@ -24,9 +24,21 @@ unreadable / truncated file or a CRC mismatch raises :class:`CheckpointError`
 saying the checkpoint is corrupted. Other config changes (learning rate, number of
 training steps, kappa, ...) are allowed on resume.
 
+Devices and processes: :meth:`Checkpointer.save` gathers every leaf's *global*
+value to the host (:func:`shc.parallel.to_host`; a collective when the env state
+is split over several processes, so every process calls ``save``), and the files
+are written once, by process 0 (Orbax writes numpy arrays and JSON on its primary
+host only; the file manifest is written by process 0). A checkpoint therefore
+holds the global arrays, independent of the device count of the run that wrote
+it; :meth:`Checkpointer.restore` reads them as host arrays and, given
+``shardings`` (e.g. ``learner.state_shardings``), places them on the current mesh,
+so a checkpoint from N devices resumes on M. Multi-host restores need the
+checkpoint directory on a file system every process can read.
+
 Policy export (:func:`export_policy`, :func:`load_policy`): ``policy.msgpack``
 (params + normalizer, flax.serialization) and ``policy.json`` (config + spec),
-each written to a temporary file and renamed into place.
+each written to a temporary file and renamed into place (by the caller on process
+0 only, see ``shc.train``).
 """
 
 from __future__ import annotations
@@ -40,6 +52,8 @@ import flax.serialization
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from shc import parallel
 
 FORMAT_VERSION = 1
 EXPORT_FORMAT_VERSION = 1
@@ -231,12 +245,13 @@ class Checkpointer:
 
     # -- save -------------------------------------------------------------------------
     def save(self, step: int, state, cfg, spec: Mapping, force: bool = True) -> None:
-        """Write ``state`` as checkpoint ``step`` (synchronously)."""
+        """Write ``state`` as checkpoint ``step`` (synchronously). Multi-process: every
+        process calls it (the arrays are gathered from all of them); process 0 writes."""
         ocp = self._ocp
         if not self.include_env_state:
             state = state.replace(rollout=None)
         leaves = _leaves(state)
-        host = jax.device_get([x for _, x in leaves])
+        host = parallel.to_host([x for _, x in leaves])
         arrays, infos = {}, []
         for i, ((path, _), x) in enumerate(zip(leaves, host)):
             x = np.asarray(x)
@@ -259,9 +274,11 @@ class Checkpointer:
         self.manager.wait_until_finished()
         # File manifest (sizes + CRC32 of the written array files): lets restore detect a
         # damaged checkpoint before handing it to tensorstore.
-        step_dir = self._step_dir(step)
-        manifest = {"files": _file_manifest(os.path.join(step_dir, "state"))}
-        _atomic_write(os.path.join(step_dir, MANIFEST), json.dumps(manifest).encode())
+        if parallel.is_main_process():
+            step_dir = self._step_dir(step)
+            manifest = {"files": _file_manifest(os.path.join(step_dir, "state"))}
+            _atomic_write(os.path.join(step_dir, MANIFEST), json.dumps(manifest).encode())
+        parallel.sync(f"shc_checkpoint_saved_{int(step)}")
 
     def _step_dir(self, step: int) -> str:
         return os.path.join(self.directory, str(int(step)))
@@ -322,12 +339,14 @@ class Checkpointer:
             values.append(x)
         return meta, values
 
-    def restore(self, template, cfg, spec: Mapping, step: int | None = None):
+    def restore(self, template, cfg, spec: Mapping, step: int | None = None, shardings=None):
         """Restore into the structure of ``template`` (a TrainState from ``init``).
 
         Returns the restored TrainState (``rollout=None`` if the checkpoint has no env
         state or ``include_env_state`` is off). Raises :class:`CheckpointError` on an
-        incompatible or corrupted checkpoint.
+        incompatible or corrupted checkpoint. ``shardings``: None (arrays on the default
+        device), or a callable ``state -> pytree of jax.sharding.Sharding`` such as
+        ``learner.state_shardings`` (the arrays are placed with them: any device count).
         """
         step = self._resolve(step)
         meta = self.read_meta(step)
@@ -368,7 +387,10 @@ class Checkpointer:
             values = [v for v, s in zip(values, meta["leaves"])
                       if not s["path"].startswith(".rollout")]
         treedef = jax.tree_util.tree_structure(template)
-        return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(v) for v in values])
+        if shardings is None:
+            return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(v) for v in values])
+        host = jax.tree_util.tree_unflatten(treedef, values)
+        return parallel.put(host, shardings(host) if callable(shardings) else shardings)
 
 
 # --------------------------------------------------------------------------------------
@@ -379,7 +401,7 @@ def export_policy(directory: str, params, normalizer, cfg, spec: Mapping) -> str
     """Write an inference-only export (params + normalizer + config/spec JSON)."""
     os.makedirs(directory, exist_ok=True)
     blob = flax.serialization.to_bytes(
-        jax.device_get({"params": params, "normalizer": normalizer}))
+        parallel.to_host({"params": params, "normalizer": normalizer}))
     meta = {"format_version": EXPORT_FORMAT_VERSION, "config": config_to_dict(cfg),
             "spec": json.loads(json.dumps(spec)), "normalizer_keys": sorted(normalizer or {}),
             "crc32": zlib.crc32(blob) & 0xFFFFFFFF}

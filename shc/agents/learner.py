@@ -42,6 +42,30 @@ network over each sequence from the GRU carry stored at the unroll start
 (truncated BPTT over the unroll, no gradient into that carry), zeroing the carry
 at the same episode starts as the rollout did.
 
+The envs are grouped in *rows* of ``num_minibatches`` consecutive envs (env
+``r * M + c`` is column ``c`` of row ``r``). Every epoch draws an independent
+random permutation of the ``M`` columns of every row, and minibatch ``j`` takes
+from every row the env in position ``j`` of that row's permutation: each env is in
+exactly one minibatch per epoch and every minibatch holds one env of every row.
+This assignment does not depend on the number of devices, and since a device's
+block of envs is a whole number of rows, a minibatch's envs on a device are
+gathered from that device's own envs (no data moves between devices).
+
+Devices
+-------
+The step runs over a ``jax.sharding.Mesh`` with one axis ``"data"``
+(:mod:`shc.parallel`; ``train.num_devices``, 0 = all devices of all processes, or
+``make_learner(..., mesh=)``). The rollout state (env states, GRU carries, episode
+accumulators), per-env curriculum entries (leaves whose leading axis is
+``num_envs``), the reset pool and the rollout / minibatch buffers are split along
+the env axis; parameters, optimizer and normalizer state, rng, counters and
+Lagrange multipliers are replicated. The step is written for the global batch:
+losses are means over the global minibatch, so the gradient XLA computes is the
+average over devices (an all-reduce across ``"data"``), and the advantage, cost
+and normalizer statistics are global too. One step on N devices equals the step on
+one device with the same ``num_envs`` up to float summation order.
+``num_envs`` must be divisible by ``num_devices * num_minibatches``.
+
 Advantages and the constraint estimate
 --------------------------------------
 Reward and cost advantages are normalized with the mean / std of the *whole*
@@ -79,6 +103,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from jax.sharding import PartitionSpec as P
+
+from shc import parallel
 from shc.agents import losses
 from shc.agents import networks as nets_lib
 from shc.agents import normalizer as norm_lib
@@ -172,6 +199,17 @@ class Learner:
     init: Callable            # key -> TrainState
     train_step: Callable      # TrainState -> (TrainState, metrics)
     init_rollout: Callable    # (key, curriculum) -> RolloutState
+    mesh: Any = None          # jax.sharding.Mesh, axis "data"
+    state_shardings: Callable = None   # TrainState (or its shape) -> pytree of shardings
+
+    @property
+    def num_devices(self) -> int:
+        return parallel.mesh_size(self.mesh)
+
+    def shard_state(self, state):
+        """``state`` (numpy or jax arrays, any placement; ``rollout`` may be None) placed
+        on this learner's mesh, as ``init`` / ``train_step`` produce it."""
+        return parallel.put(state, self.state_shardings(state))
 
     @property
     def spec(self) -> dict:
@@ -199,9 +237,10 @@ def make_optimizer(agent_cfg) -> optax.GradientTransformation:
     return optax.inject_hyperparams(make)(learning_rate=float(agent_cfg.learning_rate))
 
 
-def make_learner(env, cfg) -> Learner:
+def make_learner(env, cfg, mesh=None) -> Learner:
     """Build the learner for ``env`` (protocol of :mod:`shc.envs.toy`) and a config with
-    ``agent`` and ``train`` sections (see ``configs/g1.py``)."""
+    ``agent`` and ``train`` sections (see ``configs/g1.py``), over ``mesh`` (default:
+    :func:`shc.parallel.make_mesh` of ``train.num_devices``, 0 = all devices)."""
     a, t = cfg.agent, cfg.train
     algo = str(a.algo)
     if algo not in ALGOS:
@@ -212,9 +251,19 @@ def make_learner(env, cfg) -> Learner:
                          f"{TIMEOUT_MODES}")
     B, T = int(t.num_envs), int(t.unroll_length)
     M, E = int(a.num_minibatches), int(a.num_epochs)
-    if B % M:
-        raise ValueError(f"train.num_envs={B} must be divisible by agent.num_minibatches={M} "
-                         "(minibatches split the envs)")
+    if mesh is None:
+        mesh = parallel.make_mesh(int(_cfg_get(t, "num_devices", 0)))
+    D = parallel.mesh_size(mesh)
+    parallel.check_batch(B, D, M)
+    rep_sh = parallel.replicated(mesh)
+    env_sh = parallel.data_sharding(mesh)           # [B, ...]
+    time_env_sh = parallel.data_sharding(mesh, 1)   # [T, B, ...]
+
+    def on_envs(tree):
+        return jax.lax.with_sharding_constraint(tree, env_sh)
+
+    def on_time_envs(tree):
+        return jax.lax.with_sharding_constraint(tree, time_env_sh)
     cost_names = tuple(env.cost_names)
     m = len(cost_names)
     spec = dict(env.observation_spec)
@@ -248,6 +297,7 @@ def make_learner(env, cfg) -> Learner:
         norm_keys = ()
     norm_keys = tuple(k for k in norm_keys if k in spec and k not in LIDAR_KEYS)
     env_params = env.default_params()
+    env_params_dev = parallel.put(env_params, rep_sh)
     has_cur = hasattr(env, "init_curriculum")
     kappa_j, limit_j = jnp.asarray(kappa), jnp.asarray(cost_limit)
 
@@ -266,12 +316,30 @@ def make_learner(env, cfg) -> Learner:
         return jax.vmap(env.step, in_axes=(_axes(p), 0, 0))(p, s, a)
 
     def init_rollout(key, env_params_eff) -> RolloutState:
-        env_state = v_reset(env_params_eff, jax.random.split(key, B))
-        return RolloutState(env_state=env_state, carry=networks.init_carry((B,)),
-                            first=jnp.ones((B,), jnp.float32),
-                            ep_return=jnp.zeros((B,), jnp.float32),
-                            ep_cost=jnp.zeros((B, m), jnp.float32),
-                            ep_length=jnp.zeros((B,), jnp.float32))
+        env_state = v_reset(env_params_eff, on_envs(jax.random.split(key, B)))
+        return on_envs(RolloutState(env_state=env_state, carry=networks.init_carry((B,)),
+                                    first=jnp.ones((B,), jnp.float32),
+                                    ep_return=jnp.zeros((B,), jnp.float32),
+                                    ep_cost=jnp.zeros((B, m), jnp.float32),
+                                    ep_length=jnp.zeros((B,), jnp.float32)))
+
+    def per_env(x) -> bool:
+        return len(x.shape) >= 1 and x.shape[0] == B
+
+    def state_shardings(state):
+        """Shardings of a TrainState (or its ``jax.eval_shape``): the rollout and the
+        per-env curriculum leaves split along the envs, everything else replicated."""
+        other = jax.tree.map(lambda _: rep_sh, state.replace(rollout=None, curriculum=None))
+        ro = None
+        if state.rollout is not None:
+            bad = [jax.tree_util.keystr(p) for p, x in
+                   jax.tree_util.tree_flatten_with_path(state.rollout)[0] if not per_env(x)]
+            if bad:
+                raise ValueError(f"rollout leaves without a leading num_envs={B} axis: "
+                                 + ", ".join(bad[:8]))
+            ro = jax.tree.map(lambda _: env_sh, state.rollout)
+        cur = jax.tree.map(lambda x: env_sh if per_env(x) else rep_sh, state.curriculum)
+        return other.replace(rollout=ro, curriculum=cur)
 
     def _init(key, env_params):
         k_params, k_env, k_rng = jax.random.split(key, 3)
@@ -284,12 +352,13 @@ def make_learner(env, cfg) -> Learner:
             rng=k_rng, train_steps=jnp.zeros((), jnp.int32),
             env_steps=jnp.zeros((), jnp.uint32),
             lagrange=jnp.asarray(lag_init, jnp.float32), curriculum=cur)
-        return _strong(state)
+        state = _strong(state)
+        return jax.lax.with_sharding_constraint(state, state_shardings(state))
 
-    init_jit = jax.jit(_init)
+    init_jit = jax.jit(_init, in_shardings=(rep_sh, rep_sh))
 
     def init(key) -> TrainState:
-        return init_jit(key, env_params)
+        return init_jit(key, env_params_dev)
 
     init_rollout_jit = jax.jit(lambda key, p, cur: init_rollout(key, eff_params(p, cur)))
 
@@ -305,7 +374,7 @@ def make_learner(env, cfg) -> Learner:
             noise = jax.random.normal(k, out["mean"].shape, out["mean"].dtype)
             action = out["mean"] + jnp.exp(out["log_std"]) * noise
             logp = nets_lib.gaussian_log_prob(out["mean"], out["log_std"], action)
-            nxt = v_step(p_env, env_state, action)
+            nxt = on_envs(v_step(p_env, env_state, action))
             done = nxt.done.astype(jnp.float32)
             trunc = nxt.truncated.astype(jnp.float32) * done
             reward = nxt.reward.astype(jnp.float32)
@@ -326,10 +395,11 @@ def make_learner(env, cfg) -> Learner:
             keep = 1.0 - done
             new_c = (reset_done_envs(done, nxt, pool), carry_out, done, ep_ret * keep,
                      ep_cost * keep[:, None], ep_len * keep)
-            return new_c, tr
+            return on_envs(new_c), on_envs(tr)
 
         c0 = (ro.env_state, ro.carry, ro.first, ro.ep_return, ro.ep_cost, ro.ep_length)
-        c, traj = jax.lax.scan(body, c0, jax.random.split(key, T))
+        c, traj = jax.lax.scan(body, on_envs(c0), jax.random.split(key, T))
+        traj = on_time_envs(traj)
         new_ro = RolloutState(env_state=c[0], carry=c[1], first=c[2], ep_return=c[3],
                               ep_cost=c[4], ep_length=c[5])
         if timeout_mode == "drop":
@@ -388,6 +458,21 @@ def make_learner(env, cfg) -> Learner:
         aux["train/grad_norm"] = jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(grads)))
         return (params, opt_state) + tuple(carry[2:]), aux
 
+    # -- minibatch gather, local to every device --------------------------------------
+    R = B // M  # rows of M consecutive envs = minibatch size; a device holds R / D rows
+
+    def _local_take(data, carry0, col):
+        # On one device: data [T, R_local * M, ...], carry0 [R_local * M, ...],
+        # col [R_local] -> the env of every local row that this minibatch takes.
+        idx = jnp.arange(col.shape[0], dtype=jnp.int32) * M + col
+        return (jax.tree.map(lambda x: jnp.take(x, idx, axis=1), data),
+                jax.tree.map(lambda x: jnp.take(x, idx, axis=0), carry0))
+
+    take_minibatch = jax.shard_map(
+        _local_take, mesh=mesh, in_specs=(P(None, parallel.DATA_AXIS), P(parallel.DATA_AXIS),
+                                          P(parallel.DATA_AXIS)),
+        out_specs=(P(None, parallel.DATA_AXIS), P(parallel.DATA_AXIS)))
+
     # -- full training step -------------------------------------------------------
     traces = [0]
 
@@ -395,7 +480,7 @@ def make_learner(env, cfg) -> Learner:
         traces[0] += 1
         rng, k_pool, k_roll, k_perm = jax.random.split(state.rng, 4)
         p_env = eff_params(env_params, state.curriculum)
-        pool = v_reset(p_env, jax.random.split(k_pool, B))
+        pool = on_envs(v_reset(p_env, on_envs(jax.random.split(k_pool, B))))
         ro0 = state.rollout
         new_ro, traj = rollout(state.params, state.normalizer, ro0, pool, p_env, k_roll)
 
@@ -419,21 +504,23 @@ def make_learner(env, cfg) -> Learner:
                 "logp": traj["logp"], "value": traj["value"], "cost_value": traj["cost_value"],
                 "adv_r": adv_r_n, "adv_c": adv_c_n, "ret_r": ret_r, "ret_c": ret_c,
                 "weight": weight}
-        carry0 = ro0.carry
-        b = B // M
+        data = on_time_envs(data)
+        carry0 = on_envs(ro0.carry)
 
-        # One flat scan over epochs x minibatches; each row of ``idx`` holds the env
-        # indices of one minibatch (a fresh permutation of the envs per epoch).
-        idx = jax.vmap(lambda k: jax.random.permutation(k, B))(jax.random.split(k_perm, E))
-        idx = idx.reshape(E * M, b)
+        # One flat scan over epochs x minibatches. Row r of the envs is r*M .. r*M+M-1;
+        # ``cols[i, r]`` is the column of row r that minibatch i takes (for every epoch,
+        # a fresh permutation of the M columns of every row; see "Minibatches").
+        cols = jnp.argsort(jax.random.uniform(k_perm, (E, R, M)), axis=-1).astype(jnp.int32)
+        cols = jnp.swapaxes(cols, 1, 2).reshape(E * M, R)
+        cols = jax.lax.with_sharding_constraint(cols, time_env_sh)
 
-        def minibatch(c, rows):
-            mb = jax.tree.map(lambda x: jnp.take(x, rows, axis=1), data)
-            mb["carry0"] = jax.tree.map(lambda x: jnp.take(x, rows, axis=0), carry0)
+        def minibatch(c, col):
+            mb, mb_carry = take_minibatch(data, carry0, col)
+            mb["carry0"] = mb_carry
             return sgd_step(c, mb)
 
         c0 = (state.params, state.opt_state, state.normalizer, stats, lagrange)
-        c, aux = jax.lax.scan(minibatch, c0, idx)
+        c, aux = jax.lax.scan(minibatch, c0, cols)
         params, opt_state = c[0], c[1]
 
         normalizer = norm_lib.update_normalizer(
@@ -482,29 +569,45 @@ def make_learner(env, cfg) -> Learner:
         if hasattr(env, "curriculum_metrics"):
             metrics.update(env.curriculum_metrics(curriculum))
 
-        new_state = TrainState(
+        new_state = _strong(TrainState(
             params=params, opt_state=opt_state, normalizer=normalizer, rollout=new_ro, rng=rng,
             train_steps=state.train_steps + 1,
             env_steps=state.env_steps + jnp.uint32(B * T), lagrange=lagrange,
-            curriculum=curriculum)
-        return _strong(new_state), metrics
+            curriculum=curriculum))
+        new_state = jax.lax.with_sharding_constraint(new_state, state_shardings(new_state))
+        return new_state, jax.lax.with_sharding_constraint(metrics, rep_sh)
 
+    # Input shardings are those of the arguments (train_step below makes sure the state's
+    # are state_shardings(state)); output shardings are fixed inside, so a state goes in
+    # and out of the step with the same layout (donation reuses its buffers).
     jitted = jax.jit(_train_step, donate_argnums=(0,))
+    placement = {}  # treedef -> flat shardings of such a state
 
     def train_step(state: TrainState):
-        return jitted(state, env_params)
+        # A state from ``init`` / ``train_step`` / a restore with ``shardings`` is already
+        # in place (a cheap per-leaf check); anything else (host or default-device arrays,
+        # e.g. a restore without ``shardings``) is first moved onto the mesh, so it neither
+        # fails nor retraces.
+        leaves, treedef = jax.tree.flatten(state)
+        want = placement.get(treedef)
+        if want is None:
+            want = placement[treedef] = jax.tree.leaves(state_shardings(state))
+        if len(leaves) != len(want) or not all(
+                getattr(x, "sharding", None) == sh for x, sh in zip(leaves, want)):
+            state = parallel.put(state, state_shardings(state))
+        return jitted(state, env_params_dev)
 
     train_step.jitted = jitted
     train_step.trace_count = lambda: traces[0]
 
     def init_rollout_fn(key, curriculum=None):
         cur = curriculum if curriculum is not None else (env.init_curriculum(B) if has_cur else {})
-        return init_rollout_jit(key, env_params, cur)
+        return init_rollout_jit(key, env_params_dev, cur)
 
     return Learner(env=env, cfg=cfg, networks=networks, optimizer=optimizer,
                    env_params=env_params, cost_names=cost_names, kappa=kappa,
                    cost_limit=cost_limit, init=init, train_step=train_step,
-                   init_rollout=init_rollout_fn)
+                   init_rollout=init_rollout_fn, mesh=mesh, state_shardings=state_shardings)
 
 
 def make_train_step(env, cfg):
