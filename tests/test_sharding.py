@@ -206,3 +206,69 @@ def test_pad_leading_and_batch_check():
     parallel.check_batch(4096, 8, 4)
     with pytest.raises(ValueError, match=r"num_envs=100 .* 8 x 4 = 32"):
         parallel.check_batch(100, 8, 4)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _multi_process_cli(workdir, steps, num_processes=2, devices_per_process=2):
+    """``python -m shc.train`` as ``num_processes`` local processes (jax.distributed over
+    the SHC_* variables, CPU collectives), each with ``devices_per_process`` devices."""
+    port = _free_port()
+    cmd = [sys.executable, "-m", "shc.train", "--config",
+           os.path.join(REPO, "configs/g1.py:toy"), "--workdir", str(workdir),
+           "--config.train.num_envs=16", "--config.train.unroll_length=8",
+           "--config.agent.num_epochs=2", "--config.agent.num_minibatches=2",
+           f"--config.train.num_train_steps={steps}", "--config.train.log_every=1"]
+    procs = []
+    for i in range(num_processes):
+        env = dict(os.environ, JAX_PLATFORMS="cpu", SHC_COORDINATOR=f"127.0.0.1:{port}",
+                   SHC_NUM_PROCESSES=str(num_processes), SHC_PROCESS_ID=str(i))
+        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") +
+                            f" --xla_force_host_platform_device_count={devices_per_process}")
+        procs.append(subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE,
+                                      stderr=subprocess.STDOUT, text=True))
+    outs = []
+    try:
+        for p in procs:
+            outs.append(p.communicate(timeout=600)[0])
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    for p, out in zip(procs, outs):
+        assert p.returncode == 0, out[-6000:]
+    return outs
+
+
+def test_multi_process_training_resumes_and_matches_one_device(run, tmp_path):
+    """2 processes x 2 CPU devices (jax.distributed): 2 steps, then a resumed run to step
+    3, equal the same 3 steps on this process's single device; only process 0 logs and
+    writes."""
+    wd = tmp_path / "mp"
+    out0, out1 = _multi_process_cli(wd, 2)
+    assert "devices: 4 x cpu (2 process(es)), 16 envs = 4 per device" in out0, out0
+    assert "step 2/2" in out0 and "checkpoint at step 2" in out0, out0
+    assert "step " not in out1 and "checkpoint" not in out1, out1
+    out0, out1 = _multi_process_cli(wd, 3)
+    assert "resumed from step 2" in out0 and "checkpoint at step 3" in out0, out0
+    assert "step " not in out1, out1
+    assert len(os.listdir(wd / "tb")) == 2  # one event file per run: process 0's
+    assert os.path.exists(wd / "policy" / "policy.msgpack")
+
+    learner, cfg = run["learner"], run["cfg"]
+    template = jax.eval_shape(learner.init, jax.random.PRNGKey(0))
+    ck = ckpt_lib.Checkpointer(str(wd / "checkpoints"), read_only=True)
+    assert ck.all_steps() == [2, 3]
+    mp = worker.flat(ck.restore(template, cfg, learner.spec))
+    # the same 3 steps on 1 device: the fixture's first step (seed 0) + 2 more
+    one = ckpt_lib.Checkpointer(str(run["out"].parent / "ck1")).restore(
+        template, cfg, learner.spec, shardings=learner.state_shardings)
+    for _ in range(2):
+        one, _ = learner.train_step(one)
+    _allclose(worker.flat(one), mp, rtol=1e-4, atol=5e-5, what="3 steps, 2x2 vs 1 device")
