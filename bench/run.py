@@ -134,6 +134,7 @@ def _g1_train_config(variant, n, rays):
     cfg = g1_configs.get_config(variant)
     with cfg.unlocked():
         cfg.train.num_envs = n
+        cfg.train.num_devices = 1  # rows are per device (BENCHMARKS.md), even on multi-GPU hosts
         if rays:
             lc = sensor.default_config()
             lc.enabled = True
