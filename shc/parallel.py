@@ -171,8 +171,20 @@ def check_batch(num_envs: int, num_devices: int, num_minibatches: int) -> None:
             "agent.num_minibatches")
 
 
+def _in_place(x, sharding) -> bool:
+    """``x`` already lies as ``sharding`` says: the same mesh (so jit sees the same
+    abstract value) and an equivalent layout (e.g. P() and P("data") on one device)."""
+    if not isinstance(x, jax.Array):
+        return False
+    s = x.sharding
+    if s == sharding:
+        return True
+    return (isinstance(s, NamedSharding) and isinstance(sharding, NamedSharding)
+            and s.mesh == sharding.mesh and s.is_equivalent_to(sharding, x.ndim))
+
+
 def _leaf_put(x, sharding):
-    if isinstance(x, jax.Array) and x.sharding == sharding:
+    if _in_place(x, sharding):
         return x
     if jax.process_count() == 1 or (isinstance(x, jax.Array) and not x.is_fully_addressable):
         return jax.device_put(x, sharding)

@@ -3,13 +3,17 @@
 Public API::
 
     learner = make_learner(env, cfg)           # cfg: the full ConfigDict (agent, train)
-    state = learner.init(key)                  # TrainState
+    learner = make_learner(env, cfg, mesh=shc.parallel.make_mesh(4))   # explicit devices
+    state = learner.init(key)                  # TrainState, laid out on learner.mesh
     state, metrics = learner.train_step(state)
     init_fn, train_step = make_train_step(env, cfg)   # the same two functions
+    learner.state_shardings(state)             # pytree of NamedSharding (see "Devices")
+    learner.shard_state(host_state)            # place a (restored, host) state on the mesh
 
 ``train_step`` wraps ``jax.jit(_train_step, donate_argnums=0)`` (the input state is
 donated: do not use it after the call); ``train_step.trace_count()`` tells how many
-times it was traced (1 after any number of calls with same-typed states).
+times it was traced (1 after any number of calls with same-typed states, wherever
+they were placed: a state not laid out on the mesh is placed first).
 
 Rollout and resets
 ------------------
@@ -581,21 +585,23 @@ def make_learner(env, cfg, mesh=None) -> Learner:
     # are state_shardings(state)); output shardings are fixed inside, so a state goes in
     # and out of the step with the same layout (donation reuses its buffers).
     jitted = jax.jit(_train_step, donate_argnums=(0,))
-    placement = {}  # treedef -> flat shardings of such a state
+    placement = {}  # treedef -> flat shardings of the step's output state
 
     def train_step(state: TrainState):
-        # A state from ``init`` / ``train_step`` / a restore with ``shardings`` is already
-        # in place (a cheap per-leaf check); anything else (host or default-device arrays,
-        # e.g. a restore without ``shardings``) is first moved onto the mesh, so it neither
+        # A state from ``train_step`` is already in place (a cheap per-leaf check against
+        # the shardings of the step's last output); anything else (``init``'s output,
+        # host or default-device arrays, e.g. a restore without ``shardings``) is first
+        # placed with state_shardings (no copy for leaves already there), so it neither
         # fails nor retraces.
         leaves, treedef = jax.tree.flatten(state)
         want = placement.get(treedef)
-        if want is None:
-            want = placement[treedef] = jax.tree.leaves(state_shardings(state))
-        if len(leaves) != len(want) or not all(
-                getattr(x, "sharding", None) == sh for x, sh in zip(leaves, want)):
+        if want is None or not all(getattr(x, "sharding", None) == sh
+                                   for x, sh in zip(leaves, want)):
             state = parallel.put(state, state_shardings(state))
-        return jitted(state, env_params_dev)
+        new_state, metrics = jitted(state, env_params_dev)
+        if want is None:
+            placement[treedef] = [x.sharding for x in jax.tree.leaves(new_state)]
+        return new_state, metrics
 
     train_step.jitted = jitted
     train_step.trace_count = lambda: traces[0]
