@@ -259,6 +259,11 @@ def test_multi_process_training_resumes_and_matches_one_device(run, tmp_path):
     assert "resumed from step 2" in out0 and "checkpoint at step 3" in out0, out0
     assert "step " not in out1, out1
     assert len(os.listdir(wd / "tb")) == 2  # one event file per run: process 0's
+    # the arrays were written once, by process 0 (Orbax keeps one folder per writer)
+    for step in ("2", "3"):
+        writers = sorted(n for n in os.listdir(wd / "checkpoints" / step / "state")
+                         if n.startswith("ocdbt.process_"))
+        assert not [w for w in writers if w != "ocdbt.process_0"], writers
     assert os.path.exists(wd / "policy" / "policy.msgpack")
 
     learner, cfg = run["learner"], run["cfg"]
