@@ -135,7 +135,7 @@ def make_mesh(num_devices: int = 0, devices=None) -> Mesh:
                 "devices)" if devs and devs[0].platform == "cpu" else "")
         raise ValueError(f"num_devices={n} but only {len(devs)} {devs[0].platform if devs else ''} "
                          f"device(s) are visible{hint}")
-    if jax.process_count() > 1 and n != len(devs):
+    if devices is None and jax.process_count() > 1 and n != len(devs):
         raise ValueError(f"num_devices={n}: a multi-process run ({jax.process_count()} processes)"
                          f" uses every device of every process ({len(devs)}); set 0")
     return Mesh(np.array(devs[:n], dtype=object), (DATA_AXIS,))
