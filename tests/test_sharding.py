@@ -2,8 +2,8 @@
 checkpoints and evaluation), on the CPU.
 
 The test process keeps its single CPU device (the other tests use device 0 only, and
-the host device count is fixed once JAX starts); the 4-device half runs once per
-session in a subprocess with ``XLA_FLAGS=--xla_force_host_platform_device_count=4``
+the host device count is fixed once JAX starts; the references here use an explicit
+1-device mesh); the 4-device half runs once per session in a subprocess with ``XLA_FLAGS=--xla_force_host_platform_device_count=4``
 (``tests/sharding_worker.py``), and this module compares its results with the same
 computations done here on 1 device.
 """
@@ -46,11 +46,10 @@ def _equal(a: dict, b: dict, what=""):
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     """1-device reference (here) + the 4-device worker (subprocess)."""
-    assert jax.device_count() == 1, "the test process is meant to have one CPU device"
     d = tmp_path_factory.mktemp("sharding")
     cfg = worker.small_cfg()
     env = ToyEnv(cfg.env)
-    learner = learner_lib.make_learner(env, cfg)
+    learner = learner_lib.make_learner(env, cfg, mesh=parallel.make_mesh(1))
     assert learner.num_devices == 1
     state = learner.init(jax.random.PRNGKey(worker.SEED))
     state, metrics = learner.train_step(state)
@@ -147,14 +146,16 @@ def test_indivisible_num_envs_fails_clearly(run):
     assert errs["too_many_devices"] is not None and "num_devices=5" in errs["too_many_devices"]
     assert "4" in errs["too_many_devices"]
     assert run["info"]["num_devices_2"] == 2
-    # on this process's single device: num_envs must still split over the minibatches
+    # here, on one device: num_envs must still split over the minibatches
     cfg = worker.small_cfg(num_envs=6)
     cfg.agent.num_minibatches = 4
+    cfg.train.num_devices = 1
     with pytest.raises(ValueError, match=r"num_envs=6 .*divisible by .* 1 x 4 = 4"):
         learner_lib.make_learner(ToyEnv(cfg.env), cfg)
     cfg = worker.small_cfg()
-    cfg.train.num_devices = 2
-    with pytest.raises(ValueError, match=r"num_devices=2 but only 1 cpu device.*"
+    n = jax.device_count()
+    cfg.train.num_devices = n + 1
+    with pytest.raises(ValueError, match=rf"num_devices={n + 1} but only {n} cpu device.*"
                                          r"xla_force_host_platform_device_count"):
         learner_lib.make_learner(ToyEnv(cfg.env), cfg)
     cfg.train.num_devices = -1
