@@ -3,9 +3,10 @@ checkpoints and evaluation), on the CPU.
 
 The test process keeps its single CPU device (the other tests use device 0 only, and
 the host device count is fixed once JAX starts; the references here use an explicit
-1-device mesh); the 4-device half runs once per session in a subprocess with ``XLA_FLAGS=--xla_force_host_platform_device_count=4``
-(``tests/sharding_worker.py``), and this module compares its results with the same
-computations done here on 1 device.
+1-device mesh); the 4-device half runs once per session in a subprocess with
+``XLA_FLAGS=--xla_force_host_platform_device_count=4`` (``tests/sharding_worker.py``),
+and this module compares its results with the same computations done here on 1
+device. A last test runs the training CLI as 2 processes x 2 devices (jax.distributed).
 """
 
 import json
