@@ -133,6 +133,7 @@ def _g1_train_config(variant, n, rays):
     cfg = g1_configs.get_config(variant)
     with cfg.unlocked():
         cfg.train.num_envs = n
+        cfg.train.num_devices = 1  # rows are per device (BENCHMARKS.md), even on multi-GPU hosts
         if rays:  # keep the config's grouping (n_rays / obs_points rays per point)
             lc = cfg.env.lidar
             group = int(lc.n_rays) // int(lc.obs_points) if int(lc.obs_points) else 1
