@@ -8,6 +8,10 @@ _ROOT = pathlib.Path(__file__).resolve().parents[1]
 _SHARED = _ROOT.parent / "shared" / "menagerie"
 if "MENAGERIE_ROOT" not in os.environ and _SHARED.is_dir():
     os.environ["MENAGERIE_ROOT"] = str(_SHARED)
+elif os.environ.get("MENAGERIE_ROOT"):
+    # The README's relative MENAGERIE_ROOT=../shared/menagerie must also hold for
+    # subprocesses that start elsewhere (the notebook kernels run in notebooks/).
+    os.environ["MENAGERIE_ROOT"] = os.path.abspath(os.environ["MENAGERIE_ROOT"])
 # XLA's CPU backend spends most of a test's time optimizing code that then runs
 # a handful of steps: turn the expensive passes off (tests only).
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +

@@ -322,22 +322,26 @@ def test_masked_points_are_ignored(toy_nets):
 
 
 def test_chunked_point_encoder_equals_one_chunk_with_padding():
-    """Encoding 3 frames per scan step (10 frames: 4 steps, 2 padded frames) gives the
-    outputs and parameter gradients of encoding all frames at once, and of the plain
-    PointEncoder math on the same parameters."""
+    """Encoding at most 3 / 2 frames per scan step (a time step of 6 envs in 2 / 3
+    strided slices), a whole time step per scan step, or 1 frame per step (5 is prime)
+    gives the outputs and parameter gradients of the plain PointEncoder math on the
+    same parameters."""
     kp, kx, km = jax.random.split(jax.random.PRNGKey(7), 3)
-    pts = jax.random.normal(kx, (2, 5, 6, 3))  # [T, B, N, 3]: 10 frames
-    mask = jax.random.bernoulli(km, 0.7, (2, 5, 6)).at[0, 1].set(False)
+    pts = jax.random.normal(kx, (2, 6, 6, 3))  # [T, B, N, 3]: 12 frames
+    mask = jax.random.bernoulli(km, 0.7, (2, 6, 6)).at[0, 1].set(False)
     mk = lambda c: nets_lib.ChunkedPointEncoder((8, 4), 5, chunk=c)  # noqa: E731
     params = mk(3).init(kp, pts, mask)
     outs, grads = [], []
-    for c in (3, 0, 10, 64):
+    for c in (3, 0, 2, 64, 1):
         f = lambda p, c=c: mk(c).apply(p, pts, mask)  # noqa: E731
         outs.append(f(params))
         grads.append(jax.grad(lambda p, f=f: jnp.sum(jnp.sin(f(p))))(params))
     plain = nets_lib.PointEncoder((8, 4), 5).apply(
         {"params": params["params"]["chunks"]["enc"]}, pts, mask)
-    assert outs[0].shape == (2, 5, 5)
+    assert outs[0].shape == (2, 6, 5)
+    odd = jax.random.normal(kx, (3, 5, 6, 3))  # 5 envs per step, chunk 2: 5 slices of 1
+    np.testing.assert_allclose(mk(2).apply(params, odd, jnp.ones((3, 5, 6), bool)),
+                               mk(0).apply(params, odd, jnp.ones((3, 5, 6), bool)), atol=1e-6)
     for o, g in zip(outs[1:], grads[1:]):
         np.testing.assert_allclose(o, outs[0], atol=1e-6)
         for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(grads[0])):

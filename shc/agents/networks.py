@@ -6,8 +6,9 @@ Architecture (paper, "Network Inputs and Architecture"):
   a PointNet-style encoder applied per frame -- a shared MLP over the points,
   then masked max- and mean-pooling over the valid points (``"lidar_mask"``;
   a frame without valid points pools to zeros), then a dense layer to a
-  ``lidar_embed``-d (64) embedding (frames are encoded ``encoder_chunk`` at a time
-  in a rematerialized scan: the per-point features never exist for a whole batch) -- followed by a GRU (``gru_size``, ~128)
+  ``lidar_embed``-d (64) embedding (frames are encoded a time step, at most
+  ``encoder_chunk`` frames, at a time in a rematerialized scan: the per-point
+  features never exist for a whole minibatch) -- followed by a GRU (``gru_size``, ~128)
   that runs across env steps. The GRU carry is reset to zeros at every step
   whose ``first`` flag is set (the first observation of an episode).
 * **Actor**: ``concat(GRU output, flattened proprio history)`` -> MLP -> mean of
@@ -76,39 +77,47 @@ class _ChunkStep(nn.Module):
 
 
 class ChunkedPointEncoder(nn.Module):
-    """:class:`PointEncoder` over ``chunk`` frames at a time (``lax.scan``, rematerialized).
+    """:class:`PointEncoder` over a time-major sequence, a slice of frames at a time
+    (``lax.scan``, rematerialized).
 
     The per-point features of all frames of a minibatch do not fit a GPU
     (24 steps x 1,024 envs x 4,000 points x 192 features is 75 GB in f32); encoding
-    ``chunk`` frames per scan step, with each step recomputed in backprop, keeps the
-    activation memory at one chunk's. Same math and same parameters as
-    :class:`PointEncoder` (its parameters live under ``enc``).
+    one time step's frames (at most ``chunk`` of them) per scan step, each step
+    recomputed in backprop, keeps the activation memory at one slice's. A time step
+    with more than ``chunk`` frames is split into ``k`` strided slices (frames
+    ``j, j + k, j + 2k, ...``), so the batch axis is never cut into blocks: a batch
+    sharded over devices stays sharded the same way and no device needs another's
+    frames. Same math and same parameters as :class:`PointEncoder` (under ``enc``).
     """
     hidden: Sequence[int]
     embed: int
     activation: str = "elu"
-    chunk: int = 1024  # frames per scan step; <= 0: all frames in one step
+    chunk: int = 1024  # most frames per scan step; <= 0: a whole time step per scan step
     remat: bool = True
 
     @nn.compact
     def __call__(self, points, mask):
+        """points f32 [T, *batch, N, 3], mask [T, *batch, N] -> f32 [T, *batch, embed]."""
         lead = points.shape[:-2]
-        n = points.shape[-2]
-        s = int(np.prod(lead)) if lead else 1
-        c = s if int(self.chunk) <= 0 else max(1, min(int(self.chunk), s))
-        k = -(-s // c)
-        pad = k * c - s
-        pts = points.reshape((s, n, points.shape[-1]))
-        msk = mask.reshape((s, n))
-        if pad:
-            pts = jnp.concatenate([pts, jnp.zeros((pad,) + pts.shape[1:], pts.dtype)])
-            msk = jnp.concatenate([msk, jnp.zeros((pad, n), msk.dtype)])
+        n, d = points.shape[-2:]
+        t = lead[0] if lead else 1
+        b = int(np.prod(lead[1:])) if len(lead) > 1 else 1
+        k = 1
+        if int(self.chunk) > 0 and b > int(self.chunk):
+            k = next(q for q in range(-(-b // int(self.chunk)), b + 1) if b % q == 0)
+
+        def split(x):  # [T, b, ...] -> [T * k, b / k, ...], slice j = frames j, j + k, ...
+            x = x.reshape((t, b // k, k) + x.shape[2:])
+            return jnp.swapaxes(x, 1, 2).reshape((t * k, b // k) + x.shape[3:])
+
+        pts = split(points.reshape((t, b, n, d)))
+        msk = split(mask.reshape((t, b, n)))
         body = nn.remat(_ChunkStep, prevent_cse=False) if self.remat else _ChunkStep
         scan = nn.scan(body, variable_broadcast="params", split_rngs={"params": False},
-                       in_axes=0, out_axes=0, length=k)
-        _, emb = scan(self.hidden, self.embed, self.activation, name="chunks")(
-            None, (pts.reshape((k, c) + pts.shape[1:]), msk.reshape((k, c, n))))
-        return emb.reshape((k * c, -1))[:s].reshape(lead + (-1,))
+                       in_axes=0, out_axes=0, length=t * k)
+        _, emb = scan(self.hidden, self.embed, self.activation, name="chunks")(None, (pts, msk))
+        emb = jnp.swapaxes(emb.reshape((t, k, b // k, -1)), 1, 2)
+        return emb.reshape(lead + (-1,))
 
 
 class PointEncoder(nn.Module):
