@@ -15,9 +15,10 @@ Architecture (paper, "Network Inputs and Architecture"):
   a diagonal Gaussian over the action dims; a learned, state-independent
   ``log_std`` parameter.
 * **Critics**: ``concat(GRU output, the last critic_proprio_frames frames of the
-  proprio history (0: all), privileged)`` feeds two separate MLP trunks: a reward trunk with one output and a cost trunk
-  with one output head per cost (the cost heads share the cost trunk). The
-  perception trunk is shared by actor and critics; with
+  proprio history (0: all), privileged)`` feeds two separate MLP trunks: a reward
+  trunk with one output and a cost trunk with one output head per cost (the cost
+  heads share the cost trunk). The perception trunk is shared by actor and critics;
+  with
   ``value_grad_to_perception=False`` the critic sees it through
   ``stop_gradient`` (trained by the policy loss only).
 

@@ -4,9 +4,10 @@ Each control step casts the next ``n_rays`` rays of the scan pattern's rolling
 window from the ``lidar`` site against the active obstacles and the ground plane
 (:mod:`shc.lidar`); with ``obs_points`` set, the observation keeps the nearest return
 of each group of ``n_rays / obs_points`` consecutive rays
-(:func:`shc.lidar.sensor.nearest_per_group`). The robot's own body is self-filtered by construction (it is
-not in the cast set); with ``self_occlusion=True`` its collision geoms (except
-the torso/head that carry the sensor) block rays without returning points.
+(:func:`shc.lidar.sensor.nearest_per_group`). The robot's own body is
+self-filtered by construction (it is not in the cast set); with
+``self_occlusion=True`` its collision geoms (except the torso/head that carry the
+sensor) block rays without returning points.
 """
 
 from __future__ import annotations
