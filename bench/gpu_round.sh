@@ -2,7 +2,7 @@
 # One device call: physics floor, env step with/without LiDAR, policy forward, train
 # step, Brax PPO (bench.run), then the caster comparison (bench.lidar_bench).
 # Usage on the device: source .device/prelude.sh && bash bench/gpu_round.sh
-# Knobs (env vars): ENVS, RAYS, TRAIN_RAYS, ONLY, LB_ENVS, LB_RAYS, LB_CASTERS,
+# Knobs (env vars): ENVS, RAYS, TRAIN_RAYS, TRAIN_VARIANTS, ONLY, LB_ENVS, LB_RAYS, LB_CASTERS,
 # RUN_SECS / LB_SECS (time caps of the two parts).
 set -u
 OUT=${OUT:-/tmp/out}
@@ -11,7 +11,7 @@ export PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jaxcache}
 timeout -k 20 "${RUN_SECS:-420}" python3 -m bench.run --out "$OUT/bench" --envs "${ENVS:-4096}" \
   --only "${ONLY:-floor,env,lidar,policy,train,brax}" --lidar-rays "${RAYS:-4000}" \
-  --train-rays "${TRAIN_RAYS:-0}" --steps 10 --repeats 3 2>&1 | grep -v -i warp | tee "$OUT/bench.log"
+  --train-rays "${TRAIN_RAYS:-0}" --train-variants "${TRAIN_VARIANTS:-}" --steps 10 --repeats 3 2>&1 | grep -v -i warp | tee "$OUT/bench.log"
 timeout -k 20 "${LB_SECS:-150}" python3 -m bench.lidar_bench --envs "${LB_ENVS:-4096}" \
   --rays "${LB_RAYS:-4000}" --casters "${LB_CASTERS:-ours_static,ours_sensor_static,mjx,mujoco_lidar}" \
   --repeats 5 --max-case-seconds 10 --out "$OUT/lidar_bench.json" 2>&1 | grep -v -i warp \

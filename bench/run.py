@@ -144,12 +144,63 @@ def _g1_train_config(variant, n, rays):
     return cfg
 
 
-def bench_train(n, rays, repeats, variant="p3o_cbf"):
+def parse_overrides(spec: str) -> list[tuple[str, dict]]:
+    """``"name:key=value,key=value;name2:..."`` -> [(name, {dotted key: value})].
+
+    Values are parsed as Python literals where they are one (``1``, ``0.5``,
+    ``(32, 64)``, ``'drop'``), else kept as strings. The empty string gives []."""
+    import ast
+    out = []
+    for item in filter(None, (x.strip() for x in spec.split(";"))):
+        if ":" not in item:
+            raise SystemExit(f"--train-variants item {item!r} must look like name:key=value,...")
+        name, body = item.split(":", 1)
+        kv = {}
+        pairs, depth, cur = [], 0, ""
+        for ch in body:  # split on top-level commas only: "(32, 64)" stays one value
+            depth += ch in "([{"
+            depth -= ch in ")]}"
+            if ch == "," and depth == 0:
+                pairs.append(cur)
+                cur = ""
+            else:
+                cur += ch
+        pairs.append(cur)
+        for pair in filter(None, (x.strip() for x in pairs)):
+            if "=" not in pair:
+                raise SystemExit(f"--train-variants {name}: {pair!r} is not key=value")
+            k, v = pair.split("=", 1)
+            try:
+                kv[k.strip()] = ast.literal_eval(v.strip())
+            except (ValueError, SyntaxError):
+                kv[k.strip()] = v.strip()
+        out.append((name.strip(), kv))
+    return out
+
+
+def _apply_overrides(cfg, overrides: dict):
+    with cfg.unlocked():
+        for key, value in overrides.items():
+            node = cfg
+            *path, leaf = key.split(".")
+            for p in path:
+                if p not in node:
+                    raise KeyError(f"override {key!r}: no config field {p!r}")
+                node = node[p]
+            if leaf not in node:
+                raise KeyError(f"override {key!r}: no config field {leaf!r}")
+            node[leaf] = value
+    return cfg
+
+
+def bench_train(n, rays, repeats, variant="p3o_cbf", name="", overrides=None):
     """The full training step (rollout + GAE + update) of ``variant``; ``rays=0``: no
-    LiDAR (then the policy is an MLP: no point encoder, no GRU)."""
+    LiDAR (then the policy is an MLP: no point encoder, no GRU). ``overrides``
+    (dotted config keys) make the leave-one-out variants of the step's split, e.g.
+    ``agent.num_epochs=1`` (the update's share) or ``agent.timeout_bootstrap='drop'``."""
     from shc.agents import learner as learner_lib
     from shc.envs import nav
-    cfg = _g1_train_config(variant, n, rays)
+    cfg = _apply_overrides(_g1_train_config(variant, n, rays), overrides or {})
     env = nav.NavEnv(cfg.env)
     init, train_step = learner_lib.make_train_step(env, cfg)
     t0 = time.perf_counter()
@@ -167,8 +218,9 @@ def bench_train(n, rays, repeats, variant="p3o_cbf"):
         jax.block_until_ready(state)
         times.append(time.perf_counter() - t0)
     steps = int(cfg.train.unroll_length)
-    return _row(f"train step {variant}, LiDAR {rays or 0} rays", n, steps, compile_s,
-                float(np.median(times)), dict(init_s=round(init_s, 1)))
+    label = f"train step {variant}, LiDAR {rays or 0} rays" + (f" [{name}]" if name else "")
+    return _row(label, n, steps, compile_s, float(np.median(times)),
+                dict(init_s=round(init_s, 1), overrides=dict(overrides or {})))
 
 
 def bench_policy(n, rays, steps, repeats, variant="p3o_cbf"):
@@ -277,6 +329,9 @@ def main(argv=None):
     ap.add_argument("--lidar-rays", default="1000,4000")
     ap.add_argument("--train-rays", default="0,4000",
                     help="LiDAR rays for the train / policy rows (0: no LiDAR, MLP policy)")
+    ap.add_argument("--train-variants", default="",
+                    help="extra train rows: 'name:key=value,...;name2:...' (dotted config "
+                         "keys), e.g. 'epochs1:agent.num_epochs=1;drop:agent.timeout_bootstrap=drop'")
     ap.add_argument("--tiny", action="store_true", help="CPU smoke: 2 envs, 2 steps, 1 repeat")
     a = ap.parse_args(argv)
     if a.tiny:
@@ -325,7 +380,9 @@ def main(argv=None):
                            a.steps, a.repeats))
         if "train" in only:
             for r in [int(x) for x in a.train_rays.split(",")]:
-                add(_guard(f"train step LiDAR {r}", n, bench_train, n, r, a.repeats))
+                for vname, ov in [("", {})] + parse_overrides(a.train_variants):
+                    add(_guard(f"train step LiDAR {r} {vname}".strip(), n, bench_train, n, r,
+                               a.repeats, "p3o_cbf", vname, ov))
         if "brax" in only:
             add(_guard("Brax PPO", n, bench_brax, n))
     print(f"\n{meta}")

@@ -28,3 +28,23 @@ def test_bench_rejects_unknown_item(tmp_path):
 
     with pytest.raises(SystemExit, match="unknown --only"):
         bench_run.main(["--tiny", "--only", "floor,warp", "--out", str(tmp_path)])
+
+
+def test_train_variant_overrides_parse_and_apply():
+    import pytest
+    from configs import g1
+
+    got = bench_run.parse_overrides(
+        "epochs1:agent.num_epochs=1; wide:agent.network.point_hidden=(64, 128),"
+        "agent.timeout_bootstrap=drop")
+    assert got == [("epochs1", {"agent.num_epochs": 1}),
+                   ("wide", {"agent.network.point_hidden": (64, 128),
+                             "agent.timeout_bootstrap": "drop"})]
+    assert bench_run.parse_overrides("") == []
+    cfg = bench_run._apply_overrides(g1.get_config("toy"), got[1][1])
+    assert tuple(cfg.agent.network.point_hidden) == (64, 128)
+    assert cfg.agent.timeout_bootstrap == "drop"
+    with pytest.raises(KeyError, match="no config field 'num_epoch'"):
+        bench_run._apply_overrides(g1.get_config("toy"), {"agent.num_epoch": 1})
+    with pytest.raises(SystemExit, match="key=value"):
+        bench_run.parse_overrides("x:agent.num_epochs")
