@@ -44,6 +44,7 @@ def _network(**kw) -> ml_collections.ConfigDict:
     n.remat_encoder = True        # recompute point features in backprop (memory)
     n.critic_proprio_frames = 1   # critics: latest proprio frame + privileged (0: history)
     n.encoder_chunk = 512         # LiDAR frames per encoder scan step (memory, see networks)
+    n.encoder_dtype = "float32"   # "bfloat16": per-point layers in bf16 (speed; not yet timed)
     n.update(kw)
     return n
 

@@ -352,6 +352,25 @@ def test_chunked_point_encoder_equals_one_chunk_with_padding():
         jnp.zeros((6,), bool)))  # a frame without valid points pools to zeros
 
 
+def test_bfloat16_encoder_same_tree_close_outputs_and_bad_dtype():
+    kp, kx, km = jax.random.split(jax.random.PRNGKey(8), 3)
+    pts = 2.0 * jax.random.normal(kx, (3, 4, 50, 3))
+    mask = jax.random.bernoulli(km, 0.8, (3, 4, 50)).at[1, 2].set(False)
+    f32 = nets_lib.ChunkedPointEncoder((16, 32), 8, chunk=2)
+    b16 = nets_lib.ChunkedPointEncoder((16, 32), 8, chunk=2, dtype="bfloat16")
+    params = f32.init(kp, pts, mask)
+    assert (jax.tree.structure(params) == jax.tree.structure(b16.init(kp, pts, mask)))
+    y32, y16 = f32.apply(params, pts, mask), b16.apply(params, pts, mask)
+    assert y16.dtype == jnp.float32
+    np.testing.assert_allclose(y16, y32, atol=0.05 * float(jnp.max(jnp.abs(y32))))
+    np.testing.assert_array_equal(y16[1, 2], y32[1, 2])  # no valid point: same zero pooling
+    g = jax.grad(lambda p: jnp.sum(b16.apply(p, pts, mask) ** 2))(params)
+    assert all(x.dtype == jnp.float32 and np.all(np.isfinite(x)) for x in jax.tree.leaves(g))
+    with pytest.raises(ValueError, match="encoder_dtype"):
+        nets_lib.make_networks(ToyEnv(default_config()).observation_spec, 2, 2,
+                               {**_tiny_net_cfg(), "encoder_dtype": "float16"})
+
+
 def test_lidar_free_spec():
     env = ToyEnv({"lidar": False})
     assert "lidar" not in env.observation_spec

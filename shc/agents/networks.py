@@ -70,11 +70,13 @@ class _ChunkStep(nn.Module):
     hidden: Sequence[int]
     embed: int
     activation: str = "elu"
+    dtype: str = "float32"
 
     @nn.compact
     def __call__(self, carry, xs):
         pts, mask = xs
-        return carry, PointEncoder(self.hidden, self.embed, self.activation, name="enc")(pts, mask)
+        enc = PointEncoder(self.hidden, self.embed, self.activation, self.dtype, name="enc")
+        return carry, enc(pts, mask)
 
 
 class ChunkedPointEncoder(nn.Module):
@@ -95,6 +97,7 @@ class ChunkedPointEncoder(nn.Module):
     activation: str = "elu"
     chunk: int = 1024  # most frames per scan step; <= 0: a whole time step per scan step
     remat: bool = True
+    dtype: str = "float32"  # per-point layers: "float32" | "bfloat16"
 
     @nn.compact
     def __call__(self, points, mask):
@@ -116,29 +119,43 @@ class ChunkedPointEncoder(nn.Module):
         body = nn.remat(_ChunkStep, prevent_cse=False) if self.remat else _ChunkStep
         scan = nn.scan(body, variable_broadcast="params", split_rngs={"params": False},
                        in_axes=0, out_axes=0, length=t * k)
-        _, emb = scan(self.hidden, self.embed, self.activation, name="chunks")(None, (pts, msk))
+        _, emb = scan(self.hidden, self.embed, self.activation, self.dtype,
+                      name="chunks")(None, (pts, msk))
         emb = jnp.swapaxes(emb.reshape((t, k, b // k, -1)), 1, 2)
         return emb.reshape(lead + (-1,))
 
 
+ENCODER_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
+
 class PointEncoder(nn.Module):
-    """Per-frame PointNet: points f32 [..., N, 3], mask [..., N] -> f32 [..., embed]."""
+    """Per-frame PointNet: points f32 [..., N, 3], mask [..., N] -> f32 [..., embed].
+
+    ``dtype="bfloat16"`` computes the per-point layers (the bulk of the cost) in
+    bfloat16 with float32 parameters; pooling sums and the embedding stay float32.
+    The parameter tree does not depend on ``dtype``."""
     hidden: Sequence[int]
     embed: int
     activation: str = "elu"
+    dtype: str = "float32"
 
     @nn.compact
     def __call__(self, points, mask):
+        if self.dtype not in ENCODER_DTYPES:
+            raise ValueError(f"encoder dtype {self.dtype!r}; choose one of "
+                             f"{sorted(ENCODER_DTYPES)}")
+        dt = ENCODER_DTYPES[self.dtype]
         act = _act(self.activation)
-        h = points.astype(jnp.float32)
+        h = points.astype(dt)
         for i, w in enumerate(self.hidden):
-            h = act(nn.Dense(w, name=f"point_{i}")(h))
+            h = act(nn.Dense(w, dtype=dt, param_dtype=jnp.float32, name=f"point_{i}")(h))
         m = mask.astype(bool)[..., None]
         valid = jnp.any(m, axis=-2)
-        hmax = jnp.max(jnp.where(m, h, -jnp.inf), axis=-2)
+        hmax = jnp.max(jnp.where(m, h, -jnp.inf), axis=-2).astype(jnp.float32)
         hmax = jnp.where(valid, hmax, 0.0)
         count = jnp.sum(m.astype(jnp.float32), axis=-2)
-        hmean = jnp.sum(jnp.where(m, h, 0.0), axis=-2) / jnp.maximum(count, 1.0)
+        hmean = (jnp.sum(jnp.where(m, h.astype(jnp.float32), 0.0), axis=-2)
+                 / jnp.maximum(count, 1.0))
         z = jnp.concatenate([hmax, hmean], axis=-1)
         return act(nn.Dense(self.embed, name="embed")(z))
 
@@ -182,6 +199,7 @@ class ActorCritic(nn.Module):
     remat_encoder: bool = False
     critic_proprio_frames: int = 0  # latest proprio frames the critics see; 0: all
     encoder_chunk: int = 1024  # LiDAR frames encoded per scan step (memory); <= 0: all
+    encoder_dtype: str = "float32"  # per-point layers of the encoder: float32 | bfloat16
 
     @nn.compact
     def __call__(self, obs: Mapping[str, jax.Array], carry, first):
@@ -209,6 +227,7 @@ class ActorCritic(nn.Module):
             emb = ChunkedPointEncoder(tuple(self.point_hidden), self.lidar_embed,
                                       self.activation, chunk=int(self.encoder_chunk),
                                       remat=bool(self.remat_encoder),
+                                      dtype=str(self.encoder_dtype),
                                       name="point_encoder")(pts, mask)
             first = jnp.asarray(first)
             if lead[0] == 1:
@@ -326,6 +345,9 @@ def make_networks(observation_spec: Mapping[str, Any], action_size: int, num_cos
         raise ValueError(f"observation_spec needs a 'proprio' entry, got {list(observation_spec)}")
     spec = {k: (tuple(int(d) for d in s), jnp.dtype(t)) for k, (s, t) in observation_spec.items()}
     g = (lambda k, d: cfg.get(k, d)) if hasattr(cfg, "get") else (lambda k, d: d)
+    if str(g("encoder_dtype", "float32")) not in ENCODER_DTYPES:
+        raise ValueError(f"agent.network.encoder_dtype={g('encoder_dtype', None)!r}; choose "
+                         f"one of {sorted(ENCODER_DTYPES)}")
     module = ActorCritic(
         action_size=int(action_size), num_costs=int(num_costs),
         has_lidar="lidar" in spec, has_privileged="privileged" in spec,
@@ -340,6 +362,7 @@ def make_networks(observation_spec: Mapping[str, Any], action_size: int, num_cos
         remat_encoder=bool(g("remat_encoder", False)),
         critic_proprio_frames=int(g("critic_proprio_frames", 0)),
         encoder_chunk=int(g("encoder_chunk", 1024)),
+        encoder_dtype=str(g("encoder_dtype", "float32")),
     )
     return Networks(module=module, observation_spec=spec, action_size=int(action_size),
                     num_costs=int(num_costs))
