@@ -3,7 +3,8 @@
 # step, Brax PPO (bench.run), then the caster comparison (bench.lidar_bench).
 # Usage on the device: source .device/prelude.sh && bash bench/gpu_round.sh
 # Knobs (env vars): ENVS, RAYS, TRAIN_RAYS, TRAIN_VARIANTS, ONLY, LB_ENVS, LB_RAYS, LB_CASTERS,
-# RUN_SECS / LB_SECS (time caps of the two parts), LIDAR_BENCH=0 (skip the casters).
+# RUN_SECS / LB_SECS (time caps of the two parts), LIDAR_BENCH=0 (skip the casters),
+# SHC_COMMIT (the commit sent: the device copy's .git can be stale).
 set -u
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT/bench"

@@ -348,8 +348,10 @@ def main(argv=None):
     try:
         import mujoco
         meta["mujoco"] = mujoco.__version__
-        meta["commit"] = subprocess.run(["git", "rev-parse", "--short", "HEAD"],
-                                        capture_output=True, text=True).stdout.strip()
+        # The device's copy of the tree can carry a stale .git: the caller may name the
+        # commit it sent (SHC_COMMIT=$(git rev-parse --short HEAD) in the command line).
+        meta["commit"] = os.environ.get("SHC_COMMIT") or subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     except Exception:  # noqa: BLE001
         pass
     rows = []
