@@ -100,13 +100,6 @@ def make_mj_model(scene, cylinders_as_capsules: bool):
   spec = mujoco.MjSpec()
   spec.add_material(name="mat", rgba=[0.5, 0.5, 0.5, 1])
   wb = spec.worldbody
-  code = {
-      geoms_lib.PLANE: mujoco.mjtGeom.mjGEOM_PLANE,
-      geoms_lib.SPHERE: mujoco.mjtGeom.mjGEOM_SPHERE,
-      geoms_lib.CAPSULE: mujoco.mjtGeom.mjGEOM_CAPSULE,
-      geoms_lib.CYLINDER: mujoco.mjtGeom.mjGEOM_CYLINDER,
-      geoms_lib.BOX: mujoco.mjtGeom.mjGEOM_BOX,
-  }
   for t, s in zip(scene["types"], scene["sizes"]):
     t = int(t)
     if cylinders_as_capsules and t == geoms_lib.CYLINDER:
@@ -114,7 +107,7 @@ def make_mj_model(scene, cylinders_as_capsules: bool):
     size = np.array(s, np.float64)
     if t == geoms_lib.PLANE:
       size = np.array([0.0, 0.0, 1.0])
-    wb.add_geom(type=code[t], size=size, material="mat", group=0)
+    wb.add_geom(type=mujoco.mjtGeom(t), size=size, material="mat", group=0)  # same codes
   body = wb.add_body(name="dof_body", pos=[0, 0, -50])
   body.add_freejoint()
   body.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.05, 0, 0], group=3, mass=1.0)

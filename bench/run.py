@@ -27,14 +27,6 @@ import jax
 import numpy as np
 
 
-def _peak_bytes():
-    try:
-        st = jax.devices()[0].memory_stats() or {}
-        return st.get("peak_bytes_in_use")
-    except Exception:  # noqa: BLE001 - not every backend reports memory
-        return None
-
-
 def _mem_gib(compiled):
     """Device memory one compiled computation needs (arguments + outputs + temporaries,
     from XLA's memory analysis), GiB; None where the backend does not say."""
@@ -47,13 +39,11 @@ def _mem_gib(compiled):
         return None
 
 
-_LAST_MEM = {}
-
-
 def _time(fn, args, repeats):
+    """Compile ``fn`` (a ``jax.jit``) for ``args``, run it once, then time ``repeats``
+    calls. Returns (compile + first call s, median call s, XLA memory GiB or None)."""
     t0 = time.perf_counter()
     compiled = fn.lower(*args).compile()
-    _LAST_MEM["gib"] = _mem_gib(compiled)
     out = compiled(*args)
     jax.block_until_ready(out)
     compile_s = time.perf_counter() - t0
@@ -64,14 +54,15 @@ def _time(fn, args, repeats):
         out = fn(*args)
         jax.block_until_ready(out)
         times.append(time.perf_counter() - t0)
-    return compile_s, float(np.median(times)), out
+    return compile_s, float(np.median(times)), _mem_gib(compiled)
 
 
-def _row(name, n_envs, steps_per_call, compile_s, call_s, extra=None):
+def _row(name, n_envs, steps_per_call, compile_s, call_s, xla_mem_gib=None, extra=None):
+    from shc.train import peak_memory_gib
+    peak = peak_memory_gib()
     r = dict(name=name, num_envs=n_envs, compile_s=round(compile_s, 2),
              call_s=call_s, env_steps_per_s=n_envs * steps_per_call / call_s,
-             peak_mem_gib=(None if _peak_bytes() is None else round(_peak_bytes() / 2**30, 2)),
-             xla_mem_gib=_LAST_MEM.pop("gib", None))
+             peak_mem_gib=None if peak is None else round(peak, 2), xla_mem_gib=xla_mem_gib)
     if extra:
         r.update(extra)
     print(f"  {name:34s} envs={n_envs:5d} compile={compile_s:6.1f}s "
@@ -107,8 +98,8 @@ def bench_floor(env, n, steps, repeats):
         return jax.lax.scan(lambda d, _: (jax.vmap(lambda x: ctrl_step(x, None)[0])(d), None),
                             d, None, length=steps)[0]
 
-    c, t, _ = _time(run, (states.data,), repeats)
-    return _row("physics floor (mjx.step x substeps)", n, steps, c, t)
+    c, t, mem = _time(run, (states.data,), repeats)
+    return _row("physics floor (mjx.step x substeps)", n, steps, c, t, mem)
 
 
 def bench_env(env, n, steps, repeats, name):
@@ -124,8 +115,8 @@ def bench_env(env, n, steps, repeats, name):
             return vstep(p, s, a), None
         return jax.lax.scan(body, s, jax.random.split(key, steps))[0]
 
-    c, t, _ = _time(run, (states, jax.random.PRNGKey(1)), repeats)
-    return _row(name, n, steps, c, t)
+    c, t, mem = _time(run, (states, jax.random.PRNGKey(1)), repeats)
+    return _row(name, n, steps, c, t, mem)
 
 
 def _g1_train_config(variant, n, rays):
@@ -220,7 +211,7 @@ def bench_train(n, rays, repeats, variant="p3o_cbf", name="", overrides=None):
     steps = int(cfg.train.unroll_length)
     label = f"train step {variant}, LiDAR {rays or 0} rays" + (f" [{name}]" if name else "")
     return _row(label, n, steps, compile_s, float(np.median(times)),
-                dict(init_s=round(init_s, 1), overrides=dict(overrides or {})))
+                extra=dict(init_s=round(init_s, 1), overrides=dict(overrides or {})))
 
 
 def bench_policy(n, rays, steps, repeats, variant="p3o_cbf"):
@@ -251,8 +242,8 @@ def bench_policy(n, rays, steps, repeats, variant="p3o_cbf"):
             return c, out["mean"][0, 0]
         return jax.lax.scan(body, carry, None, length=steps)
 
-    c, t, _ = _time(run, (params, obs, carry), repeats)
-    return _row(f"policy forward, LiDAR {rays or 0} rays", n, steps, c, t)
+    c, t, mem = _time(run, (params, obs, carry), repeats)
+    return _row(f"policy forward, LiDAR {rays or 0} rays", n, steps, c, t, mem)
 
 
 def _shim_device_put_replicated():
@@ -305,7 +296,7 @@ def bench_brax(n, unroll_length=24, num_minibatches=4, epochs=5, steps_per_epoch
     call_s = steps_per_epoch * per_step / sps[-1]
     return _row("Brax PPO (MLP, no LiDAR)", n, steps_per_epoch * unroll_length,
                 t_first[0] if t_first else 0.0, call_s,
-                dict(epochs_sps=[round(x) for x in sps]))
+                extra=dict(epochs_sps=[round(x) for x in sps]))
 
 
 def _guard(name, n, fn, *args):

@@ -287,6 +287,15 @@ def test_invalid_geoms_never_hit_and_ties():
   assert int(ids2[0]) == 0
 
 
+def test_geom_codes_are_mujoco_codes():
+  # shc.lidar keeps MuJoCo's mjtGeom numbers without importing mujoco; callers (the env,
+  # bench.lidar_bench) pass them straight to MuJoCo.
+  for ours, mj in ((geoms_lib.PLANE, MJ.mjGEOM_PLANE), (geoms_lib.SPHERE, MJ.mjGEOM_SPHERE),
+                   (geoms_lib.CAPSULE, MJ.mjGEOM_CAPSULE), (geoms_lib.CYLINDER, MJ.mjGEOM_CYLINDER),
+                   (geoms_lib.BOX, MJ.mjGEOM_BOX)):
+    assert ours == int(mj)
+
+
 def test_geoms_helpers(scenes):
   sc = scenes[0]
   model, data = sc["model"], sc["data"]
