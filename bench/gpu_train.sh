@@ -2,7 +2,8 @@
 # One device call of resumable training: resume runs/$NAME (from the warm machine's
 # copy, or from the carried parts in .carry/$NAME.tgz.*), train for $SECS seconds
 # (SIGTERM: the trainer finishes its step, checkpoints, exports the policy), then send
-# the run folder back as $OUT/$NAME.tgz.aa, .ab, ... (15 MiB parts).
+# the run folder back as $OUT/$NAME.tgz.aa, .ab, ... (15 MiB parts), its chunk log
+# ($OUT/chunks_$NAME.jsonl: append it to training/$NAME/log.jsonl) and the JAX cache.
 # Usage on the device: source .device/prelude.sh && NAME=p3o_cbf SECS=480 bash bench/gpu_train.sh [overrides]
 set -u
 OUT=${OUT:-/tmp/out}
@@ -11,7 +12,7 @@ VARIANT=${VARIANT:-$NAME}
 SECS=${SECS:-480}
 RUN=runs/$NAME
 mkdir -p "$OUT" "$RUN"
-export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jaxcache}
+source bench/jaxcache.sh && jaxcache_restore
 if [ ! -d "$RUN/checkpoints" ] && ls .carry/"$NAME".tgz.* >/dev/null 2>&1; then
   cat .carry/"$NAME".tgz.* | tar xz -C "$RUN" && echo "restored $RUN from .carry"
 fi
@@ -21,6 +22,8 @@ timeout -s TERM -k 90 "$SECS" python3 -m shc.train --config "configs/g1.py:$VARI
   --config.train.num_train_steps=100000 --config.train.log_every=5 "$@" 2>&1 \
   | grep -v -i warp | tee -a "$OUT/train_$NAME.log"
 tar czf - -C "$RUN" . | split -b 15m - "$OUT/$NAME.tgz."
+[ -f "$RUN/chunks.jsonl" ] && cp "$RUN/chunks.jsonl" "$OUT/chunks_$NAME.jsonl"
+jaxcache_save
 ls -la "$OUT"
 if [ -n "${EVAL_TRIALS:-}" ]; then
   t0=$(date +%s)

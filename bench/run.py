@@ -1,6 +1,6 @@
 """One benchmark suite: physics floor, env step (with/without LiDAR), policy, train step.
 
-    python -m bench.run --out DIR [--envs 1024,4096,8192] [--only floor,env,lidar,policy,train,brax]
+    python -m bench.run --out DIR [--envs 1024,4096,8192] [--only floor,env,lidar,policy,split,train,brax]
     python -m bench.run --tiny --out /tmp/bench      # CPU smoke (CI)
 
 Every number is measured after a warm-up call, device-synchronized
@@ -214,6 +214,63 @@ def bench_train(n, rays, repeats, variant="p3o_cbf", name="", overrides=None):
                 extra=dict(init_s=round(init_s, 1), overrides=dict(overrides or {})))
 
 
+# Overrides whose split rows reuse the default config's collected batch (and compile only
+# their update): keys of the learning half only, plus the encoder's chunking and dtype,
+# which also touch the rollout's one policy forward per step but are timed here for
+# the update (their collect is not re-timed; the row says ``reused_default_batch``).
+REUSE_BATCH_KEYS = ("agent.num_epochs", "agent.num_minibatches", "agent.network.remat_encoder",
+                    "agent.network.value_grad_to_perception", "agent.learning_rate",
+                    "agent.max_grad_norm", "agent.value_clip", "agent.lr_schedule",
+                    "agent.network.encoder_chunk", "agent.network.encoder_dtype")
+
+
+def _same_tree(a, b) -> bool:
+    la, ta = jax.tree.flatten(a)
+    lb, tb = jax.tree.flatten(b)
+    return ta == tb and all(x.shape == y.shape and x.dtype == y.dtype for x, y in zip(la, lb))
+
+
+def bench_split(n, rays, repeats, variants=(), variant="p3o_cbf"):
+    """The training step's two phases timed on their own (``Learner.train_step.collect``:
+    pool reset + rollout = physics, LiDAR, policy forward; ``.update``: GAE + epochs x
+    minibatches of SGD + normalizer + metrics), for the default config and for each
+    ``(name, overrides)`` of ``variants``. A variant whose overrides are all in
+    ``REUSE_BATCH_KEYS`` reuses the default's collected batch (and state, when its tree
+    is the same) and compiles only its update; any other variant times its own collect
+    too. Returns a list of rows; env steps/s of a phase row = batch env steps / phase s."""
+    from shc.agents import learner as learner_lib
+    from shc.envs import nav
+    T = None
+    rows = []
+    base = {}
+    for vname, ov in [("", {})] + list(variants):
+        cfg = _apply_overrides(_g1_train_config(variant, n, rays), ov)
+        T = int(cfg.train.unroll_length)
+        env = nav.NavEnv(cfg.env)
+        tag = f"LiDAR {rays or 0} rays" + (f" [{vname}]" if vname else "")
+        reuse = bool(base) and all(k in REUSE_BATCH_KEYS for k in ov)
+        lr = learner_lib.make_learner(env, cfg)
+        ts = lr.train_step
+        if reuse:
+            same = _same_tree(jax.eval_shape(lr.init, jax.random.PRNGKey(0)), base["state"])
+            state = base["state"] if same else lr.init(jax.random.PRNGKey(0))
+            traj, ro, keys = base["batch"]
+        else:
+            state = lr.init(jax.random.PRNGKey(0))
+            c, t, mem = _time(ts.collect, (state, ts.env_params), repeats)
+            rows.append(_row(f"collect (rollout) {tag}", n, T, c, t, mem,
+                             extra=dict(overrides=dict(ov), phase="collect")))
+            traj, ro, keys = ts.collect(state, ts.env_params)
+            jax.block_until_ready(traj)
+            if not base:
+                base.update(state=state, batch=(traj, ro, keys))
+        c, t, mem = _time(ts.update, (state, traj, ro, keys), repeats)
+        rows.append(_row(f"update {tag}", n, T, c, t, mem,
+                         extra=dict(overrides=dict(ov), phase="update",
+                                    reused_default_batch=reuse)))
+    return rows
+
+
 def bench_policy(n, rays, steps, repeats, variant="p3o_cbf"):
     """The actor-critic forward pass alone (normalizer, point encoder, GRU, MLP heads),
     ``steps`` calls scanned, on random observations of the env's spec."""
@@ -323,13 +380,21 @@ def main(argv=None):
     ap.add_argument("--train-variants", default="",
                     help="extra train rows: 'name:key=value,...;name2:...' (dotted config "
                          "keys), e.g. 'epochs1:agent.num_epochs=1;drop:agent.timeout_bootstrap=drop'")
-    ap.add_argument("--tiny", action="store_true", help="CPU smoke: 2 envs, 2 steps, 1 repeat")
+    ap.add_argument("--split-variants", default="",
+                    help="extra rows of --only split, same syntax as --train-variants; "
+                         "variants of update-only keys reuse the default's collected batch")
+    ap.add_argument("--tiny", action="store_true",
+                    help="CPU smoke: 4 envs, 2 steps, 1 repeat, 64 rays (options left at their "
+                         "defaults); split rows on the smoke config")
     a = ap.parse_args(argv)
     if a.tiny:
-        a.envs, a.steps, a.repeats, a.lidar_rays, a.train_rays = "4", 2, 1, "64", "0,64"
+        tiny = dict(envs="4", steps=2, repeats=1, lidar_rays="64", train_rays="0,64")
+        for k, v in tiny.items():
+            if getattr(a, k) == ap.get_default(k):
+                setattr(a, k, v)
     envs = [int(x) for x in a.envs.split(",")]
     only = set(a.only.split(","))
-    known = {"floor", "env", "lidar", "policy", "train", "brax"}
+    known = {"floor", "env", "lidar", "policy", "split", "train", "brax"}
     if only - known:
         raise SystemExit(f"unknown --only item(s) {sorted(only - known)}; known: {sorted(known)}")
     os.makedirs(a.out, exist_ok=True)
@@ -376,6 +441,13 @@ def main(argv=None):
                 for vname, ov in [("", {})] + parse_overrides(a.train_variants):
                     add(_guard(f"train step LiDAR {r} {vname}".strip(), n, bench_train, n, r,
                                a.repeats, "p3o_cbf", vname, ov))
+        if "split" in only:
+            for r in [int(x) for x in a.train_rays.split(",")]:
+                res = _guard(f"split LiDAR {r}", n, bench_split, n, r, a.repeats,
+                             parse_overrides(a.split_variants),
+                             "smoke" if a.tiny else "p3o_cbf")
+                for row in (res if isinstance(res, list) else [res]):
+                    add(row)
         if "brax" in only:
             add(_guard("Brax PPO", n, bench_brax, n))
     print(f"\n{meta}")

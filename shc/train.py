@@ -104,6 +104,37 @@ def _progress_line(step, total, env_steps, sps, eta, m, cost_names) -> str:
     return " | ".join(parts)
 
 
+# Metrics of the chunk log (``<workdir>/chunks.jsonl``): the last logged value of each.
+CHUNK_METRICS = ("rollout/reward", "episode/return", "episode/length", "episode_end/success",
+                 "episode_end/collision", "episode_end/fall", "curriculum/level_mean",
+                 "curriculum/success_rate", "train/action_std", "train/learning_rate")
+
+
+def _commit() -> str:
+    """The commit being run: ``SHC_COMMIT`` (set by the device scripts: a copied tree's
+    .git can be stale), else ``git rev-parse``, else ""."""
+    if os.environ.get("SHC_COMMIT"):
+        return os.environ["SHC_COMMIT"]
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, cwd=os.path.dirname(os.path.abspath(__file__)),
+                              timeout=10).stdout.strip()
+    except Exception:  # noqa: BLE001
+        return ""
+
+
+def append_chunk_record(path: str, record: dict) -> None:
+    """Append one JSON line to the run's chunk log (append-only: one line per call of
+    :func:`train`, i.e. per training chunk)."""
+    line = json.dumps(record, sort_keys=True) + "\n"
+    with open(path, "a") as f:
+        f.write(line)
+        f.flush()
+        os.fsync(f.fileno())
+
+
 class _StopFlag:
     """SIGTERM / SIGINT handler: ask the loop to checkpoint and stop."""
 
@@ -195,6 +226,7 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
     last_saved = step if ckpt.latest_step() == step else None
     win_t, win_step = time.time(), step
     t_start = time.time()
+    first_step_s, sps_windows, last_m = None, [], {}
     with _StopFlag() as stop:
         stopped = False
         while step < total and not stopped:
@@ -203,7 +235,8 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
             if step == start_step + 1:
                 jax.block_until_ready(metrics)
                 mem = peak_memory_gib()
-                log(f"first step (incl. compile) took {time.time() - t_start:.1f}s"
+                first_step_s = time.time() - t_start
+                log(f"first step (incl. compile) took {first_step_s:.1f}s"
                     + ("" if mem is None else f", peak device memory {mem:.2f} GiB"))
                 win_t, win_step = time.time(), step
                 last_ckpt_t = time.time()  # the checkpoint clock starts after compilation
@@ -213,6 +246,9 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
                 dt = max(now - win_t, 1e-9)
                 sps = (step - win_step) * B * T / dt if step > win_step else float("nan")
                 eta = (total - step) * dt / (step - win_step) if step > win_step else float("nan")
+                if math.isfinite(sps):
+                    sps_windows.append(sps)
+                last_m = m
                 win_t, win_step = now, step
                 log(_progress_line(step, total, step * B * T, sps, eta, m, learner.cost_names))
                 for k, v in m.items():
@@ -248,6 +284,25 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
         ckpt_lib.export_policy(os.path.join(workdir, "policy"), state.params, state.normalizer,
                                cfg, learner.spec)
     writer.close()
+    if main_proc and step > start_step:
+        mem = peak_memory_gib()
+        rec = {"date": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(t_start)),
+               "variant": cfg.get("variant", ""), "commit": _commit(),
+               "device": f"{D} x {jax.devices()[0].device_kind}", "jax": jax.__version__,
+               "num_envs": B, "unroll_length": T,
+               "start_step": start_step, "end_step": step,
+               "start_env_steps": start_step * B * T, "end_env_steps": step * B * T,
+               "wall_s": round(time.time() - t_start, 1),
+               "first_step_s": None if first_step_s is None else round(first_step_s, 1),
+               # median of the logged windows (the first starts after compilation)
+               "env_steps_per_s": (round(sorted(sps_windows)[len(sps_windows) // 2])
+                                   if sps_windows else None),
+               "peak_mem_gib": None if mem is None else round(mem, 2),
+               "stopped_by_signal": bool(stopped)}
+        for k in CHUNK_METRICS + tuple(f"rollout/cost/{n}" for n in learner.cost_names):
+            v = last_m.get(k)
+            rec[k] = round(v, 5) if v is not None and math.isfinite(v) else None
+        append_chunk_record(os.path.join(workdir, "chunks.jsonl"), rec)
     return state
 
 

@@ -48,3 +48,17 @@ def test_train_variant_overrides_parse_and_apply():
         bench_run._apply_overrides(g1.get_config("toy"), {"agent.num_epoch": 1})
     with pytest.raises(SystemExit, match="key=value"):
         bench_run.parse_overrides("x:agent.num_epochs")
+
+
+def test_bench_split_rows_reuse_the_default_batch(tmp_path):
+    # The step's two phases on the smoke config: the default's collect + update, then an
+    # update-only variant that reuses the default's batch (no second collect row).
+    bench_run.main(["--tiny", "--only", "split", "--train-rays", "64",
+                    "--split-variants", "epochs2:agent.num_epochs=2", "--out", str(tmp_path)])
+    rows = json.loads((tmp_path / "bench.json").read_text())["rows"]
+    assert [r.get("phase") for r in rows] == ["collect", "update", "update"], rows
+    assert [r["reused_default_batch"] for r in rows[1:]] == [False, True]
+    assert rows[2]["overrides"] == {"agent.num_epochs": 2}
+    for r in rows:
+        assert "error" not in r, r
+        assert math.isfinite(r["env_steps_per_s"]) and r["env_steps_per_s"] > 0

@@ -6,6 +6,7 @@ and shared by the compile, resume, checkpoint, policy and learning tests.
 
 import copy
 import glob
+import json
 import os
 import signal
 import subprocess
@@ -61,6 +62,21 @@ def test_train_step_compiles_once_and_runs_twice(setup):
     for k, v in m2.items():
         if not k.startswith(("episode", "episode_end")):
             assert np.isfinite(v), k
+
+
+def test_collect_then_update_equals_train_step(setup):
+    # The benchmark's two phases compose to the training step.
+    cfg, env, learner = setup
+    state = learner.init(jax.random.PRNGKey(3))
+    ts = learner.train_step
+    traj, new_ro, keys = ts.collect(state, ts.env_params)
+    assert traj["reward"].shape == (cfg.train.unroll_length, cfg.train.num_envs)
+    split_state, split_m = ts.update(state, traj, new_ro, keys)
+    full_state, full_m = ts(state)
+    for x, y in zip(jax.tree.leaves(split_state), jax.tree.leaves(full_state)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(float(split_m["loss/total"]), float(full_m["loss/total"]),
+                               rtol=1e-5)
 
 
 def test_exact_resume_bit_for_bit(setup, tmp_path):
@@ -351,5 +367,15 @@ def test_cli_runs_checkpoints_and_resumes(tmp_path):
     assert "received signal" in out, out
     steps = [int(n) for n in os.listdir(os.path.join(wd, "checkpoints")) if n.isdigit()]
     assert max(steps) >= 4, (steps, out)
+    # the chunk log: one appended line per call, contiguous steps
+    with open(os.path.join(wd, "chunks.jsonl")) as f:
+        chunks = [json.loads(x) for x in f]
+    assert [c["start_step"] for c in chunks] == [0, 2], chunks
+    assert chunks[0]["end_step"] == 2 and chunks[1]["end_step"] == max(steps)
+    assert chunks[1]["stopped_by_signal"] and not chunks[0]["stopped_by_signal"]
+    assert chunks[1]["end_env_steps"] == max(steps) * 8 * 8
+    for c in chunks:
+        assert c["variant"] == "toy" and c["wall_s"] > 0 and "rollout/reward" in c
+        assert "rollout/cost/hazard" in c and "curriculum/level_mean" in c
     policy, params, carry = load_policy(wd)
     assert callable(policy) and "gru" in carry

@@ -480,13 +480,28 @@ def make_learner(env, cfg, mesh=None) -> Learner:
     # -- full training step -------------------------------------------------------
     traces = [0]
 
-    def _train_step(state: TrainState, env_params):
-        traces[0] += 1
+    # The step is two pure phases, ``_collect`` (reset pool + rollout: physics, LiDAR,
+    # policy forward) and ``_update`` (GAE, epochs x minibatches of SGD, normalizer,
+    # metrics, curriculum); ``_train_step`` is their composition, compiled as one. The
+    # benchmark (bench.run ``--only split``) times the two phases on their own.
+    def _collect(state: TrainState, env_params):
+        """state -> (traj {name: [T, B, ...]}, new RolloutState, key of the update)."""
         rng, k_pool, k_roll, k_perm = jax.random.split(state.rng, 4)
         p_env = eff_params(env_params, state.curriculum)
         pool = on_envs(v_reset(p_env, on_envs(jax.random.split(k_pool, B))))
+        new_ro, traj = rollout(state.params, state.normalizer, state.rollout, pool, p_env,
+                               k_roll)
+        return traj, new_ro, (rng, k_perm)
+
+    def _train_step(state: TrainState, env_params):
+        traces[0] += 1
+        traj, new_ro, keys = _collect(state, env_params)
+        return _update(state, traj, new_ro, keys)
+
+    def _update(state: TrainState, traj, new_ro, keys):
+        """The learning half of the step: ``traj`` and ``new_ro`` from ``_collect``."""
+        rng, k_perm = keys
         ro0 = state.rollout
-        new_ro, traj = rollout(state.params, state.normalizer, ro0, pool, p_env, k_roll)
 
         done, trunc = traj["done"], traj["truncated"]
         drop = timeout_mode == "drop"
@@ -605,6 +620,12 @@ def make_learner(env, cfg, mesh=None) -> Learner:
 
     train_step.jitted = jitted
     train_step.trace_count = lambda: traces[0]
+    # The two phases on their own (benchmarks; same shardings, no donation):
+    # collect(state) -> (traj, new_rollout, keys); update(state, traj, new_rollout, keys)
+    # -> (state, metrics). update(state, *collect(state)) equals train_step(state).
+    train_step.collect = jax.jit(_collect)
+    train_step.update = jax.jit(_update)
+    train_step.env_params = env_params_dev
 
     def init_rollout_fn(key, curriculum=None):
         cur = curriculum if curriculum is not None else (env.init_curriculum(B) if has_cur else {})
