@@ -325,9 +325,10 @@ def _shim_device_put_replicated():
 
 def bench_brax(n, unroll_length=24, num_minibatches=4, epochs=5, steps_per_epoch=5):
     """Brax's own PPO trainer on the shc env without LiDAR (MLP policy, proprio
-    observation), same env count, unroll length, minibatches and epochs as the shc
-    config. Brax times every epoch of ``steps_per_epoch`` training steps; the first
-    includes compilation, the last of the later ones is reported."""
+    observation), same env count, unroll length, minibatches, epochs and MLP widths
+    (actor and critic hidden layers, ELU) as the shc config. Brax times every epoch of
+    ``steps_per_epoch`` training steps; the first includes compilation, the last of the
+    later ones is reported."""
     from brax.training.agents.ppo import train as brax_ppo
     from shc.envs import brax_env, nav
     _shim_device_put_replicated()
@@ -343,7 +344,17 @@ def bench_brax(n, unroll_length=24, num_minibatches=4, epochs=5, steps_per_epoch
             sps.append(float(metrics["training/sps"]))
             t_first.append(time.perf_counter() - t0)
 
+    import functools
+
+    from brax.training.agents.ppo import networks as brax_nets
+    # Same MLP widths as the shc actor and critics (configs/g1.py), not Brax's defaults.
+    cfg_nets = _g1_train_config("p3o_cbf", n, 0).agent.network
+    factory = functools.partial(brax_nets.make_ppo_networks,
+                                policy_hidden_layer_sizes=tuple(cfg_nets.actor_hidden),
+                                value_hidden_layer_sizes=tuple(cfg_nets.critic_hidden),
+                                activation=jax.nn.elu)
     brax_ppo.train(env, num_timesteps=3 * steps_per_epoch * per_step, num_envs=n,
+                   network_factory=factory,
                    episode_length=int(cfg.episode_length), unroll_length=unroll_length,
                    batch_size=batch, num_minibatches=num_minibatches,
                    num_updates_per_batch=epochs, normalize_observations=True,

@@ -45,6 +45,12 @@ def _network(**kw) -> ml_collections.ConfigDict:
     n.critic_proprio_frames = 1   # critics: latest proprio frame + privileged (0: history)
     n.encoder_chunk = 512         # LiDAR frames per encoder scan step (memory, see networks)
     n.encoder_dtype = "float32"   # "bfloat16": per-point layers in bf16 (speed; not yet timed)
+    n.encoder_impl = "xla"        # "pallas": fused per-point MLP + pooling kernel on GPU
+                                  # (shc.agents.fused_pointnet; same parameters, XLA elsewhere)
+    # Knobs of the fused kernel (0: the kernel's default), see fused_point_mlp_pool.
+    n.encoder_kernel = ml_collections.ConfigDict(dict(
+        block_points=0, block_frames=0, bwd_block_frames=0, num_warps=0, num_stages=0,
+        bwd_num_warps=0, bwd_num_stages=0))
     n.update(kw)
     return n
 

@@ -371,6 +371,42 @@ def test_bfloat16_encoder_same_tree_close_outputs_and_bad_dtype():
                                {**_tiny_net_cfg(), "encoder_dtype": "float16"})
 
 
+def test_fused_encoder_impl_equals_xla_outputs_and_gradients():
+    # The Pallas kernel (interpret mode on the CPU) inside the chunked encoder: same
+    # parameter tree, outputs and parameter gradients as the XLA path; "pallas" off a
+    # GPU is the XLA path itself.
+    kp, kx, km = jax.random.split(jax.random.PRNGKey(9), 3)
+    pts = 2.0 * jax.random.normal(kx, (2, 3, 37, 3))
+    mask = jax.random.bernoulli(km, 0.7, (2, 3, 37)).at[1, 1].set(False)
+    xla = nets_lib.ChunkedPointEncoder((16, 32), 8, chunk=2)
+    fused = nets_lib.ChunkedPointEncoder((16, 32), 8, chunk=2, impl="pallas_interpret")
+    params = xla.init(kp, pts, mask)
+    assert jax.tree.structure(params) == jax.tree.structure(fused.init(kp, pts, mask))
+    np.testing.assert_allclose(fused.apply(params, pts, mask), xla.apply(params, pts, mask),
+                               rtol=1e-5, atol=1e-6)
+    r = jax.random.normal(jax.random.PRNGKey(1), (2, 3, 8))
+    gx = jax.grad(lambda p: jnp.sum(xla.apply(p, pts, mask) * r))(params)
+    gf = jax.grad(lambda p: jnp.sum(fused.apply(p, pts, mask) * r))(params)
+    for a, b in zip(jax.tree.leaves(gf), jax.tree.leaves(gx)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    if jax.default_backend() != "gpu":
+        off_gpu = nets_lib.ChunkedPointEncoder((16, 32), 8, chunk=2, impl="pallas")
+        np.testing.assert_array_equal(off_gpu.apply(params, pts, mask),
+                                      xla.apply(params, pts, mask))
+    spec = ToyEnv(default_config()).observation_spec
+    with pytest.raises(ValueError, match="encoder_impl"):
+        nets_lib.make_networks(spec, 2, 2, {**_tiny_net_cfg(), "encoder_impl": "cuda"})
+    with pytest.raises(ValueError, match="unknown knob"):
+        nets_lib.make_networks(spec, 2, 2, {**_tiny_net_cfg(), "encoder_kernel": {"warps": 8}})
+    nets = nets_lib.make_networks(spec, 2, 2, {**_tiny_net_cfg(), "encoder_impl": "pallas",
+                                               "encoder_kernel": {"num_warps": 8,
+                                                                  "block_points": 0}})
+    assert nets.module.encoder_kernel == (("num_warps", 8),)
+    with pytest.raises(ValueError, match="needs activation 'elu'"):
+        nets_lib.make_networks(spec, 2, 2, {**_tiny_net_cfg(), "encoder_impl": "pallas",
+                                            "activation": "relu"})
+
+
 def test_lidar_free_spec():
     env = ToyEnv({"lidar": False})
     assert "lidar" not in env.observation_spec

@@ -71,11 +71,14 @@ class _ChunkStep(nn.Module):
     embed: int
     activation: str = "elu"
     dtype: str = "float32"
+    impl: str = "xla"
+    kernel: tuple = ()
 
     @nn.compact
     def __call__(self, carry, xs):
         pts, mask = xs
-        enc = PointEncoder(self.hidden, self.embed, self.activation, self.dtype, name="enc")
+        enc = PointEncoder(self.hidden, self.embed, self.activation, self.dtype, self.impl,
+                           self.kernel, name="enc")
         return carry, enc(pts, mask)
 
 
@@ -98,6 +101,8 @@ class ChunkedPointEncoder(nn.Module):
     chunk: int = 1024  # most frames per scan step; <= 0: a whole time step per scan step
     remat: bool = True
     dtype: str = "float32"  # per-point layers: "float32" | "bfloat16"
+    impl: str = "xla"       # "xla" | "pallas" | "pallas_interpret" (see PointEncoder)
+    kernel: tuple = ()      # fused kernel knobs, (name, value) pairs
 
     @nn.compact
     def __call__(self, points, mask):
@@ -107,7 +112,8 @@ class ChunkedPointEncoder(nn.Module):
         t = lead[0] if lead else 1
         b = int(np.prod(lead[1:])) if len(lead) > 1 else 1
         k = 1
-        if int(self.chunk) > 0 and b > int(self.chunk):
+        fused = _fused_active(self.impl)  # no per-point activations to chunk or recompute
+        if not fused and int(self.chunk) > 0 and b > int(self.chunk):
             k = next(q for q in range(-(-b // int(self.chunk)), b + 1) if b % q == 0)
 
         def split(x):  # [T, b, ...] -> [T * k, b / k, ...], slice j = frames j, j + k, ...
@@ -116,11 +122,12 @@ class ChunkedPointEncoder(nn.Module):
 
         pts = split(points.reshape((t, b, n, d)))
         msk = split(mask.reshape((t, b, n)))
-        body = nn.remat(_ChunkStep, prevent_cse=False) if self.remat else _ChunkStep
+        body = (nn.remat(_ChunkStep, prevent_cse=False) if self.remat and not fused
+                else _ChunkStep)
         scan = nn.scan(body, variable_broadcast="params", split_rngs={"params": False},
                        in_axes=0, out_axes=0, length=t * k)
-        _, emb = scan(self.hidden, self.embed, self.activation, self.dtype,
-                      name="chunks")(None, (pts, msk))
+        _, emb = scan(self.hidden, self.embed, self.activation, self.dtype, self.impl,
+                      self.kernel, name="chunks")(None, (pts, msk))
         emb = jnp.swapaxes(emb.reshape((t, k, b // k, -1)), 1, 2)
         return emb.reshape(lead + (-1,))
 
@@ -128,24 +135,74 @@ class ChunkedPointEncoder(nn.Module):
 ENCODER_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 
 
+ENCODER_IMPLS = ("xla", "pallas", "pallas_interpret")
+
+
+def _fused_active(impl: str) -> bool:
+    """Whether encoder ``impl`` runs the fused kernel here (``"pallas"``: on a GPU only)."""
+    if impl not in ENCODER_IMPLS:
+        raise ValueError(f"encoder impl {impl!r}; choose one of {ENCODER_IMPLS}")
+    return impl == "pallas_interpret" or (impl == "pallas" and jax.default_backend() == "gpu")
+
+
+class _DenseParams(nn.Module):
+    """The parameters of ``nn.Dense(features)`` (same names, shapes and initializers),
+    without applying them: the fused encoder reads them, and checkpoints stay
+    interchangeable between encoder implementations."""
+    in_features: int
+    features: int
+
+    @nn.compact
+    def __call__(self):
+        k = self.param("kernel", nn.initializers.lecun_normal(),
+                       (self.in_features, self.features), jnp.float32)
+        b = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        return k, b
+
+
 class PointEncoder(nn.Module):
     """Per-frame PointNet: points f32 [..., N, 3], mask [..., N] -> f32 [..., embed].
 
     ``dtype="bfloat16"`` computes the per-point layers (the bulk of the cost) in
     bfloat16 with float32 parameters; pooling sums and the embedding stay float32.
-    The parameter tree does not depend on ``dtype``."""
+    ``impl`` picks how the per-point layers and the pooling run (same math, same
+    parameter tree): ``"xla"`` (plain JAX), ``"pallas"`` (the fused kernel of
+    :mod:`shc.agents.fused_pointnet` on a GPU, where the per-point activations never
+    leave the chip; plain JAX on other backends) or ``"pallas_interpret"`` (the
+    kernel in Pallas interpret mode on any backend: tests). The fused kernel needs
+    the ELU activation. The parameter tree depends on neither ``dtype`` nor ``impl``."""
     hidden: Sequence[int]
     embed: int
     activation: str = "elu"
     dtype: str = "float32"
+    impl: str = "xla"
+    kernel: tuple = ()  # (name, value) knobs of the fused kernel (block sizes, warps)
 
     @nn.compact
     def __call__(self, points, mask):
         if self.dtype not in ENCODER_DTYPES:
             raise ValueError(f"encoder dtype {self.dtype!r}; choose one of "
                              f"{sorted(ENCODER_DTYPES)}")
-        dt = ENCODER_DTYPES[self.dtype]
         act = _act(self.activation)
+        if _fused_active(self.impl):
+            if self.activation != "elu":
+                raise ValueError(f"encoder impl {self.impl!r} needs activation 'elu', "
+                                 f"not {self.activation!r}")
+            from shc.agents import fused_pointnet
+
+            widths = (points.shape[-1],) + tuple(self.hidden)
+            layers = [_DenseParams(widths[i], w, name=f"point_{i}")()
+                      for i, w in enumerate(self.hidden)]
+            lead = points.shape[:-2]
+            f = int(np.prod(lead)) if lead else 1
+            hmax, hsum, count = fused_pointnet.fused_point_mlp_pool(
+                points.reshape((f,) + points.shape[-2:]).astype(jnp.float32),
+                mask.reshape((f, mask.shape[-1])), layers, compute_dtype=self.dtype,
+                interpret=self.impl == "pallas_interpret", **dict(self.kernel))
+            hmean = hsum / jnp.maximum(count, 1.0)[:, None]
+            z = jnp.concatenate([hmax, hmean], axis=-1).reshape(lead + (-1,))
+            return act(nn.Dense(self.embed, name="embed")(z))
+        dt = ENCODER_DTYPES[self.dtype]
         h = points.astype(dt)
         for i, w in enumerate(self.hidden):
             h = act(nn.Dense(w, dtype=dt, param_dtype=jnp.float32, name=f"point_{i}")(h))
@@ -200,6 +257,8 @@ class ActorCritic(nn.Module):
     critic_proprio_frames: int = 0  # latest proprio frames the critics see; 0: all
     encoder_chunk: int = 1024  # LiDAR frames encoded per scan step (memory); <= 0: all
     encoder_dtype: str = "float32"  # per-point layers of the encoder: float32 | bfloat16
+    encoder_impl: str = "xla"       # xla | pallas (fused kernel on GPU) | pallas_interpret
+    encoder_kernel: tuple = ()      # (name, value) knobs of the fused kernel
 
     @nn.compact
     def __call__(self, obs: Mapping[str, jax.Array], carry, first):
@@ -228,6 +287,8 @@ class ActorCritic(nn.Module):
                                       self.activation, chunk=int(self.encoder_chunk),
                                       remat=bool(self.remat_encoder),
                                       dtype=str(self.encoder_dtype),
+                                      impl=str(self.encoder_impl),
+                                      kernel=tuple(self.encoder_kernel),
                                       name="point_encoder")(pts, mask)
             first = jnp.asarray(first)
             if lead[0] == 1:
@@ -334,6 +395,23 @@ class Networks:
         return out, carry
 
 
+KERNEL_KNOBS = ("block_points", "block_frames", "bwd_block_frames", "num_warps", "num_stages",
+                "bwd_num_warps", "bwd_num_stages")
+
+
+def _kernel_knobs(knobs) -> tuple:
+    """``agent.network.encoder_kernel`` (mapping of fused-kernel knobs; None or 0 values
+    keep the kernel's default) -> sorted (name, int) pairs."""
+    if not knobs:
+        return ()
+    items = dict(knobs.items() if hasattr(knobs, "items") else knobs)
+    bad = sorted(set(items) - set(KERNEL_KNOBS))
+    if bad:
+        raise ValueError(f"agent.network.encoder_kernel: unknown knob(s) {bad}; known: "
+                         f"{KERNEL_KNOBS}")
+    return tuple(sorted((k, int(v)) for k, v in items.items() if v))
+
+
 def make_networks(observation_spec: Mapping[str, Any], action_size: int, num_costs: int,
                   cfg: Mapping[str, Any]) -> Networks:
     """Build the actor-critic from an observation spec and ``config.agent.network``.
@@ -348,6 +426,12 @@ def make_networks(observation_spec: Mapping[str, Any], action_size: int, num_cos
     if str(g("encoder_dtype", "float32")) not in ENCODER_DTYPES:
         raise ValueError(f"agent.network.encoder_dtype={g('encoder_dtype', None)!r}; choose "
                          f"one of {sorted(ENCODER_DTYPES)}")
+    impl = str(g("encoder_impl", "xla"))
+    if impl not in ENCODER_IMPLS:
+        raise ValueError(f"agent.network.encoder_impl={impl!r}; choose one of {ENCODER_IMPLS}")
+    if impl != "xla" and str(g("activation", "elu")) != "elu":
+        raise ValueError(f"agent.network.encoder_impl={impl!r} needs activation 'elu', not "
+                         f"{g('activation', None)!r}")
     module = ActorCritic(
         action_size=int(action_size), num_costs=int(num_costs),
         has_lidar="lidar" in spec, has_privileged="privileged" in spec,
@@ -363,6 +447,8 @@ def make_networks(observation_spec: Mapping[str, Any], action_size: int, num_cos
         critic_proprio_frames=int(g("critic_proprio_frames", 0)),
         encoder_chunk=int(g("encoder_chunk", 1024)),
         encoder_dtype=str(g("encoder_dtype", "float32")),
+        encoder_impl=impl,
+        encoder_kernel=_kernel_knobs(g("encoder_kernel", None)),
     )
     return Networks(module=module, observation_spec=spec, action_size=int(action_size),
                     num_costs=int(num_costs))
