@@ -215,13 +215,18 @@ def bench_train(n, rays, repeats, variant="p3o_cbf", name="", overrides=None):
 
 
 # Overrides whose split rows reuse the default config's collected batch (and compile only
-# their update): keys of the learning half only, plus the encoder's chunking and dtype,
-# which also touch the rollout's one policy forward per step but are timed here for
+# their update): keys of the learning half only, plus the encoder's chunking, dtype and
+# implementation, which also touch the rollout's policy forward but are timed for
 # the update (their collect is not re-timed; the row says ``reused_default_batch``).
 REUSE_BATCH_KEYS = ("agent.num_epochs", "agent.num_minibatches", "agent.network.remat_encoder",
                     "agent.network.value_grad_to_perception", "agent.learning_rate",
                     "agent.max_grad_norm", "agent.value_clip", "agent.lr_schedule",
-                    "agent.network.encoder_chunk", "agent.network.encoder_dtype")
+                    "agent.network.encoder_chunk", "agent.network.encoder_dtype",
+                    "agent.network.encoder_impl")
+
+
+def _reuses_batch(key: str) -> bool:
+    return key in REUSE_BATCH_KEYS or key.startswith("agent.network.encoder_kernel.")
 
 
 def _same_tree(a, b) -> bool:
@@ -248,7 +253,7 @@ def bench_split(n, rays, repeats, variants=(), variant="p3o_cbf"):
         T = int(cfg.train.unroll_length)
         env = nav.NavEnv(cfg.env)
         tag = f"LiDAR {rays or 0} rays" + (f" [{vname}]" if vname else "")
-        reuse = bool(base) and all(k in REUSE_BATCH_KEYS for k in ov)
+        reuse = bool(base) and all(_reuses_batch(k) for k in ov)
         lr = learner_lib.make_learner(env, cfg)
         ts = lr.train_step
         if reuse:
