@@ -70,9 +70,15 @@ def _row(name, n_envs, steps_per_call, compile_s, call_s, xla_mem_gib=None, extr
     return r
 
 
-def make_env(lidar_rays: int | None):
+def make_env(lidar_rays: int | None, overrides: dict | None = None):
+    """The nav env (no LiDAR, or ``lidar_rays`` rays), with env config ``overrides``
+    (``{"sim_dt": 0.005, "iterations": 2}``: keys of ``nav.default_config()``)."""
     from shc.envs import nav
     cfg = nav.default_config()
+    for k, v in (overrides or {}).items():
+        if k not in cfg:
+            raise KeyError(f"env override {k!r}: no field of nav.default_config()")
+        cfg[k] = v
     if lidar_rays:
         from shc.lidar import sensor
         cfg.lidar = sensor.default_config()
@@ -81,8 +87,9 @@ def make_env(lidar_rays: int | None):
     return nav.NavEnv(cfg)
 
 
-def bench_floor(env, n, steps, repeats):
-    """mjx.step x substeps of the same scene, nothing else."""
+def bench_floor(env, n, steps, repeats, name="", overrides=None):
+    """mjx.step x substeps of the same scene, nothing else (one row = one control step
+    of ``env.n_substeps`` substeps; ``overrides`` only label the row)."""
     from mujoco import mjx
     p = env.default_params()
     states = jax.jit(jax.vmap(env.reset, in_axes=(None, 0)))(
@@ -99,7 +106,9 @@ def bench_floor(env, n, steps, repeats):
                             d, None, length=steps)[0]
 
     c, t, mem = _time(run, (states.data,), repeats)
-    return _row("physics floor (mjx.step x substeps)", n, steps, c, t, mem)
+    label = "physics floor (mjx.step x substeps)" + (f" [{name}]" if name else "")
+    return _row(label, n, steps, c, t, mem,
+                extra=dict(overrides=dict(overrides or {}), substeps=int(env.n_substeps)))
 
 
 def bench_env(env, n, steps, repeats, name):
@@ -399,6 +408,9 @@ def main(argv=None):
     ap.add_argument("--split-variants", default="",
                     help="extra rows of --only split, same syntax as --train-variants; "
                          "variants of update-only keys reuse the default's collected batch")
+    ap.add_argument("--floor-variants", default="",
+                    help="extra physics-floor rows with env settings, e.g. "
+                         "'dt5:sim_dt=0.005;iter2:iterations=2,ls_iterations=4'")
     ap.add_argument("--tiny", action="store_true",
                     help="CPU smoke: 4 envs, 2 steps, 1 repeat, 64 rays (options left at their "
                          "defaults); split rows on the smoke config")
@@ -439,6 +451,9 @@ def main(argv=None):
         print(f"== {n} envs", flush=True)
         if "floor" in only:
             add(_guard("physics floor", n, bench_floor, base, n, a.steps, a.repeats))
+            for vname, ov in parse_overrides(a.floor_variants):
+                add(_guard(f"physics floor [{vname}]", n, bench_floor, make_env(None, ov), n,
+                           a.steps, a.repeats, vname, ov))
         if "env" in only:
             add(_guard("env step, no LiDAR", n, bench_env, base, n, a.steps, a.repeats,
                        "env step, no LiDAR"))

@@ -11,11 +11,15 @@ from bench import run as bench_run
 
 
 def test_bench_tiny_rows(tmp_path):
-    bench_run.main(["--tiny", "--only", "floor,policy", "--out", str(tmp_path)])
+    bench_run.main(["--tiny", "--only", "floor,policy", "--floor-variants", "dt5:sim_dt=0.005",
+                    "--out", str(tmp_path)])
     data = json.loads((tmp_path / "bench.json").read_text())
     names = [r["name"] for r in data["rows"]]
-    assert names == ["physics floor (mjx.step x substeps)", "policy forward, LiDAR 0 rays",
-                     "policy forward, LiDAR 64 rays"]
+    assert names == ["physics floor (mjx.step x substeps)",
+                     "physics floor (mjx.step x substeps) [dt5]",
+                     "policy forward, LiDAR 0 rays", "policy forward, LiDAR 64 rays"]
+    assert [r["substeps"] for r in data["rows"][:2]] == [5, 4]  # 20 ms of 4 ms / of 5 ms
+    assert data["rows"][1]["overrides"] == {"sim_dt": 0.005}
     for r in data["rows"]:
         assert "error" not in r, r
         assert r["num_envs"] == 4 and math.isfinite(r["env_steps_per_s"])

@@ -65,7 +65,10 @@ MANIFEST = "shc_files.json"
 COMPAT_KEYS = ("agent.algo", "agent.network", "env.kind")
 # agent.network entries that do not change the parameters or the function computed
 # (initialization and memory / gradient-routing switches) may differ on resume.
-NETWORK_FREE_KEYS = ("init_log_std", "remat_encoder", "value_grad_to_perception")
+# agent.network keys that may change between save and restore: they change how the
+# same parameters are computed with (or trained), not the parameters.
+NETWORK_FREE_KEYS = ("init_log_std", "remat_encoder", "value_grad_to_perception",
+                     "encoder_chunk", "encoder_dtype", "encoder_impl", "encoder_kernel")
 
 
 class CheckpointError(RuntimeError):
