@@ -244,14 +244,15 @@ def _same_tree(a, b) -> bool:
     return ta == tb and all(x.shape == y.shape and x.dtype == y.dtype for x, y in zip(la, lb))
 
 
-def bench_split(n, rays, repeats, variants=(), variant="p3o_cbf"):
+def bench_split(n, rays, repeats, variants=(), variant="p3o_cbf", add=None):
     """The training step's two phases timed on their own (``Learner.train_step.collect``:
     pool reset + rollout = physics, LiDAR, policy forward; ``.update``: GAE + epochs x
     minibatches of SGD + normalizer + metrics), for the default config and for each
     ``(name, overrides)`` of ``variants``. A variant whose overrides are all in
     ``REUSE_BATCH_KEYS`` reuses the default's collected batch (and state, when its tree
     is the same) and compiles only its update; any other variant times its own collect
-    too. Returns a list of rows; env steps/s of a phase row = batch env steps / phase s."""
+    too. Returns a list of rows (each also passed to ``add`` as soon as it is measured);
+    env steps/s of a phase row = batch env steps / phase s."""
     from shc.agents import learner as learner_lib
     from shc.envs import nav
     T = None
@@ -274,6 +275,8 @@ def bench_split(n, rays, repeats, variants=(), variant="p3o_cbf"):
             c, t, mem = _time(ts.collect, (state, ts.env_params), repeats)
             rows.append(_row(f"collect (rollout) {tag}", n, T, c, t, mem,
                              extra=dict(overrides=dict(ov), phase="collect")))
+            if add:
+                add(rows[-1])
             traj, ro, keys = ts.collect(state, ts.env_params)
             jax.block_until_ready(traj)
             if not base:
@@ -282,6 +285,8 @@ def bench_split(n, rays, repeats, variants=(), variant="p3o_cbf"):
         rows.append(_row(f"update {tag}", n, T, c, t, mem,
                          extra=dict(overrides=dict(ov), phase="update",
                                     reused_default_batch=reuse)))
+        if add:
+            add(rows[-1])
     return rows
 
 
@@ -476,9 +481,9 @@ def main(argv=None):
             for r in [int(x) for x in a.train_rays.split(",")]:
                 res = _guard(f"split LiDAR {r}", n, bench_split, n, r, a.repeats,
                              parse_overrides(a.split_variants),
-                             "smoke" if a.tiny else "p3o_cbf")
-                for row in (res if isinstance(res, list) else [res]):
-                    add(row)
+                             "smoke" if a.tiny else "p3o_cbf", add)
+                if not isinstance(res, list):  # the error row of a failed split
+                    add(res)
         if "brax" in only:
             add(_guard("Brax PPO", n, bench_brax, n))
     print(f"\n{meta}")

@@ -170,6 +170,9 @@ def test_bad_inputs_raise():
         fp.fused_point_pool(pts, mask, w1, b1, w2, b2, compute_dtype="f16", interpret=True)
 
 
+@pytest.mark.skipif(jax.default_backend() == "gpu",
+                    reason="cross-lowering for CUDA is the CPU's check; a GPU compiles for real "
+                           "(jax 0.11.2 on an H100 raised 'No supported GPU devices found' here)")
 def test_lowers_for_triton():
     """The kernels lower to Triton IR for CUDA (no GPU needed; not compiled to PTX)."""
     S = jax.ShapeDtypeStruct
