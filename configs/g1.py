@@ -44,7 +44,8 @@ def _network(**kw) -> ml_collections.ConfigDict:
     n.remat_encoder = True        # recompute point features in backprop (memory)
     n.critic_proprio_frames = 1   # critics: latest proprio frame + privileged (0: history)
     n.encoder_chunk = 512         # LiDAR frames per encoder scan step (memory, see networks)
-    n.encoder_dtype = "float32"   # "bfloat16": per-point layers in bf16 (speed; not yet timed)
+    n.encoder_dtype = "float32"   # "bfloat16": per-point layers in bf16 (the G1 variants'
+                                  # default: update 1.53x, training step 1.33x on an H100)
     n.encoder_impl = "xla"        # "pallas": fused per-point MLP + pooling kernel on GPU
                                   # (shc.agents.fused_pointnet; same parameters, XLA elsewhere)
     # Knobs of the fused kernel (0: the kernel's default), see fused_point_mlp_pool.
@@ -81,6 +82,8 @@ def _agent(cost_names, **kw) -> ml_collections.ConfigDict:
     a.num_minibatches = 4
     a.adv_eps = 1e-8
     a.cost_adv_std_min = 0.0      # floor on σ_C (0: the paper's plain normalization)
+    a.mask_absent_costs = True    # a cost that is 0 in the whole batch gets zero advantages
+                                  # (not its critic's noise normalized to unit variance)
     a.timeout_bootstrap = "final_value"   # final_value | drop (Brax-style)
     a.lagrange_lr = 0.05
     a.lagrange_init = 0.0
@@ -160,7 +163,7 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
                             shaping=False)
         else:  # ppo_shaping: proximity folded into the reward, costs only logged
             c.env = _g1_env(G1_COSTS, comfort=False, shaping=True)
-        c.agent = _agent(G1_COSTS)
+        c.agent = _agent(G1_COSTS, network=_network(encoder_dtype="bfloat16"))
         c.train = _train()
         if variant == "ppo_shaping":
             c.agent.algo = "ppo"

@@ -187,6 +187,35 @@ def test_normalize_advantages_and_violation():
     np.testing.assert_allclose(v, [0.4, 0.5], rtol=1e-5)
 
 
+def test_absent_cost_gets_zero_advantage_and_no_penalty_gradient():
+    # Cost 0 occurs, cost 1 never does: its advantages are only critic noise, which
+    # normalization would blow up to unit variance; the mask zeroes them (and μ).
+    k = jax.random.split(jax.random.PRNGKey(4), 3)
+    costs = jnp.zeros((6, 5, 2)).at[2, 3, 0].set(1.0)                     # [T, B, m]
+    raw = jnp.stack([jax.random.normal(k[0], (6, 5)),
+                     1e-3 * jax.random.normal(k[1], (6, 5))], -1)        # critic noise
+    adv_n, mu, sigma = losses.normalize_advantages(raw, cost_axis=True)
+    assert float(jnp.std(adv_n[..., 1])) > 0.99                           # noise -> unit σ
+    adv_m, mu_m = losses.mask_absent_costs(costs, adv_n, mu)
+    np.testing.assert_array_equal(adv_m[..., 0], adv_n[..., 0])
+    np.testing.assert_array_equal(adv_m[..., 1], 0.0)
+    np.testing.assert_array_equal(mu_m, [mu[0], 0.0])
+    old_lp = jax.random.normal(k[2], (6, 5))
+    adv_r = jnp.ones((6, 5))
+
+    def loss(lp, a_c, m_c):
+        return losses.p3o_policy_loss(lp, old_lp, adv_r, a_c, jnp.zeros(2), m_c, sigma,
+                                      jnp.array([0.0, 1.0]), 0.2)[0]
+    # With κ = (0, 1), only cost 1's penalty differs from PPO; masked, it adds nothing.
+    g_masked = jax.grad(loss)(old_lp + 0.01, adv_m, mu_m)
+    g_ppo = jax.grad(lambda lp: losses.ppo_policy_loss(lp, old_lp, adv_r, 0.2)[0])(old_lp + 0.01)
+    np.testing.assert_allclose(g_masked, g_ppo, rtol=1e-6, atol=1e-9)
+    # Unmasked, the noise's μ/σ (> 0 here) switches the penalty on and its gradient is
+    # larger than the reward's own.
+    g_noise = jax.grad(loss)(old_lp + 0.01, adv_n, mu)
+    assert float(jnp.max(jnp.abs(g_noise - g_ppo))) > float(jnp.max(jnp.abs(g_ppo)))
+
+
 def test_lagrangian_pieces():
     adv_r = jnp.array([1.0, -1.0])
     adv_c = jnp.array([[1.0, 0.0], [0.0, 2.0]])

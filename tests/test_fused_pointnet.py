@@ -189,7 +189,9 @@ def test_lowers_for_triton():
     assert text.count("__gpu$xla.gpu.triton") >= 2
 
 
-@pytest.mark.skipif(jax.default_backend() != "gpu", reason="needs a GPU")
+# tests/conftest.py defaults JAX_PLATFORMS to cpu: on a GPU machine run
+#   JAX_PLATFORMS=cuda python -m pytest tests/test_fused_pointnet.py -k gpu
+@pytest.mark.skipif(jax.default_backend() != "gpu", reason="needs a GPU (JAX_PLATFORMS=cuda)")
 @pytest.mark.parametrize("precision,tol,grad_tol", [(jax.lax.Precision.HIGHEST, 1e-4, 1e-3),
                                                     (None, 2e-2, 5e-2)])
 def test_compiled_matches_reference_on_gpu(precision, tol, grad_tol, interpret=False):

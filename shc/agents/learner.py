@@ -289,6 +289,7 @@ def make_learner(env, cfg, mesh=None) -> Learner:
     cvf_coef = float(_cfg_get(a, "cost_value_coef", 1.0))
     adv_eps = float(_cfg_get(a, "adv_eps", 1e-8))
     cost_std_min = float(_cfg_get(a, "cost_adv_std_min", 0.0))
+    mask_absent = bool(_cfg_get(a, "mask_absent_costs", True))
     lr_schedule = str(_cfg_get(a, "lr_schedule", "constant"))
     desired_kl = float(_cfg_get(a, "desired_kl", 0.01))
     lr_min, lr_max = float(_cfg_get(a, "lr_min", 1e-5)), float(_cfg_get(a, "lr_max", 1e-2))
@@ -513,6 +514,8 @@ def make_learner(env, cfg, mesh=None) -> Learner:
         adv_r_n, mu_r, sigma_r = losses.normalize_advantages(adv_r, weight, eps=adv_eps)
         adv_c_n, mu_c, sigma_c = losses.normalize_advantages(adv_c, weight, cost_axis=True,
                                                              eps=adv_eps, std_min=cost_std_min)
+        if mask_absent:
+            adv_c_n, mu_c = losses.mask_absent_costs(traj["cost"], adv_c_n, mu_c)
         violation = losses.constraint_violation(traj["cost"], limit_j, gamma_c)
         lagrange = state.lagrange
         if algo == "ppo_lag":

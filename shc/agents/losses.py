@@ -112,6 +112,24 @@ def normalize_advantages(adv: jax.Array, weights: jax.Array | None = None,
     return (adv - mu) / (sigma + eps), mu, sigma
 
 
+def mask_absent_costs(costs: jax.Array, adv_c: jax.Array, mu_c: jax.Array):
+    """Zero the normalized advantages (and their mean) of costs that never occur.
+
+    A cost that is 0 at every step of the batch (e.g. obstacle costs in an
+    obstacle-free episode) has a true advantage of 0; its GAE advantages are only the
+    cost critic's errors, and normalizing them by their own tiny σ turns that noise into
+    unit-variance advantages that the P3O penalty (whose ``max{0, ·}`` the noisy
+    ``μ/σ`` switches on and off) or the Lagrangian mix then feed to the policy.
+
+    Args:
+      costs: f32 [*n, m] per-step costs of the batch; adv_c: f32 [*n, m] normalized
+        cost advantages; mu_c: f32 [m] their un-normalized batch mean.
+    Returns: (adv_c, mu_c) with cost j's entries 0 wherever ``costs[..., j]`` is all 0.
+    """
+    present = jnp.any(costs != 0, axis=tuple(range(costs.ndim - 1)))   # [m]
+    return jnp.where(present, adv_c, 0.0), jnp.where(present, mu_c, 0.0)
+
+
 def constraint_violation(costs: jax.Array, cost_limits: jax.Array, gamma_c,
                          weights: jax.Array | None = None) -> jax.Array:
     """``(1-γ_c)(J_C - d)`` per cost, with ``(1-γ_c) J_C`` ≈ batch mean per-step cost.
