@@ -1,6 +1,7 @@
 """The G1 navigation environment: model, geometry, rewards/costs, physics, resets."""
 
 
+import dataclasses
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -245,6 +246,27 @@ def test_reward_is_weighted_sum_times_dt():
     r, c, terms = rewards.compute(q, SETTINGS, scales, ("distance", "cbf"))
     assert float(r) == pytest.approx(0.02 * (2.0 + 0.5))
     assert c.shape == (2,) and set(terms) == set(scales)
+
+
+def test_only_positive_clips_the_terms_but_not_termination_or_shaping():
+    # command 0 and standing: tracking terms 1 each; tilted gravity (0.6, 0, -0.8):
+    # orientation = 0.36; a fall (terminated).
+    q = _quantities(gravity=jnp.array([0.6, 0.0, -0.8]), terminated=jnp.asarray(True))
+    scales = {"tracking_lin_vel": 2.0, "tracking_ang_vel": 0.5, "orientation": -10.0,
+              "termination": -20.0}
+    body = 2.0 + 0.5 - 10.0 * 0.36                                       # -1.1 < 0
+    clipped, _, _ = rewards.compute(q, SETTINGS, scales, ())
+    assert float(clipped) == pytest.approx(0.02 * (0.0 - 20.0))
+    raw, _, _ = rewards.compute(q, dataclasses.replace(SETTINGS, only_positive=False),
+                                scales, ())
+    assert float(raw) == pytest.approx(0.02 * (body - 20.0))
+    # a positive sum is not touched; the shaping penalty is added after the clip
+    q2 = _quantities(d_obs=jnp.asarray(0.3))
+    s2 = {"tracking_lin_vel": 2.0, "proximity": -10.0}
+    r2, _, terms = rewards.compute(q2, SETTINGS, s2, ())
+    assert float(terms["proximity"]) > 0
+    assert float(r2) == pytest.approx(0.02 * (2.0 - 10.0 * float(terms["proximity"])))
+    assert "only_positive" in nav.default_config().reward
 
 
 def test_variant_switches_select_terms():

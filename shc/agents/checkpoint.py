@@ -63,10 +63,10 @@ MANIFEST = "shc_files.json"
 
 # Config entries that must match between a checkpoint and the run restoring it.
 COMPAT_KEYS = ("agent.algo", "agent.network", "env.kind")
-# agent.network entries that do not change the parameters or the function computed
-# (initialization and memory / gradient-routing switches) may differ on resume.
-# agent.network keys that may change between save and restore: they change how the
-# same parameters are computed with (or trained), not the parameters.
+# agent.network entries that may differ on resume: initialization, memory and
+# gradient-routing switches, and how the same parameters are computed (encoder
+# chunking, dtype, implementation and kernel knobs), none of which changes the
+# parameter tree.
 NETWORK_FREE_KEYS = ("init_log_std", "remat_encoder", "value_grad_to_perception",
                      "encoder_chunk", "encoder_dtype", "encoder_impl", "encoder_kernel")
 

@@ -28,6 +28,14 @@ Playground's G1 joystick task and the authors' own G1 config): ``orientation``,
 (``ppo_shaping`` only): ``proximity``, ``shaped_joint_limit``,
 ``shaped_self_collision``.
 
+Also an addition: with ``only_positive`` (default on; legged_gym's
+``only_positive_rewards``, Playground's ``clip(sum * dt, 0)``) the sum of the terms
+is clipped at 0 before ``termination`` and the shaping terms are added
+(``UNCLIPPED``). Without it the G1 learned to fall: every step alive cost more than
+the fall penalty (H100 run of 28M env steps: per-step reward -0.09 at the start,
+all episodes ending in falls after 0.4-0.9 s, the trained policy falling sooner than
+zero actions do).
+
 The comfort terms act within ``comfort_range`` of the nearest obstacle (an
 addition: the paper does not say how far they reach; ungated, the approach
 penalty would fight velocity tracking towards any obstacle in the arena).
@@ -114,6 +122,7 @@ class RewardSettings:
     ctrl_dt: float = 0.02
     pose_weights: tuple = ()  # per actuated joint, for ``pose``
     soft_limit: float = 0.95  # fraction of the joint range for ``dof_pos_limits``
+    only_positive: bool = True  # clip the sum of the terms (but UNCLIPPED) at 0
 
 
 def _moving_cmd(q):
@@ -246,6 +255,10 @@ GAIT = ("orientation", "ang_vel_xy", "base_height", "feet_air_time", "feet_slip"
         "dof_pos_limits", "stand_still", "termination")
 SHAPING = ("proximity", "shaped_joint_limit", "shaped_self_collision")
 ALL_TERMS = TASK + AUXILIARY + COMFORT + GAIT + SHAPING
+# Added after the ``only_positive`` clip, so they stay penalties (legged_gym adds the
+# termination term after its clip; the shaping baseline's safety penalties must not
+# vanish under it either).
+UNCLIPPED = ("termination",) + SHAPING
 
 
 def default_scales() -> dict[str, float]:
@@ -301,11 +314,18 @@ def compute(q: StepQuantities, p: RewardSettings, scales: dict[str, float],
         terms listed are computed (weight 0 terms are skipped);
       cost_names: the costs to return, in order.
     Returns:
-      reward: f32 [] ``ctrl_dt * sum(scale * term)``,
+      reward: f32 [] ``ctrl_dt * (sum(scale * term) + sum over UNCLIPPED)``, the first
+        sum clipped at 0 when ``p.only_positive``,
       cost: f32 [len(cost_names)],
       terms: {name: unscaled term value}.
     """
     terms = {n: TERMS[n](q, p) for n, w in scales.items() if w != 0.0}
-    reward = p.ctrl_dt * sum(scales[n] * v for n, v in terms.items())
+    body = sum((scales[n] * v for n, v in terms.items() if n not in UNCLIPPED),
+               jnp.zeros((), jnp.float32))
+    if p.only_positive:
+        body = jnp.maximum(body, 0.0)
+    after = sum((scales[n] * v for n, v in terms.items() if n in UNCLIPPED),
+                jnp.zeros((), jnp.float32))
+    reward = p.ctrl_dt * (body + after)
     cost = jnp.stack([COSTS[n](q, p) for n in cost_names]) if cost_names else jnp.zeros((0,))
     return jnp.asarray(reward, jnp.float32), cost.astype(jnp.float32), terms
