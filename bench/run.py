@@ -19,7 +19,6 @@ import argparse
 import json
 import os
 import platform
-import subprocess
 import sys
 import time
 
@@ -439,8 +438,8 @@ def main(argv=None):
         meta["mujoco"] = mujoco.__version__
         # The device's copy of the tree can carry a stale .git: the caller may name the
         # commit it sent (SHC_COMMIT=$(git rev-parse --short HEAD) in the command line).
-        meta["commit"] = os.environ.get("SHC_COMMIT") or subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+        from shc.train import commit_id
+        meta["commit"] = commit_id()
     except Exception:  # noqa: BLE001
         pass
     rows = []

@@ -110,7 +110,7 @@ CHUNK_METRICS = ("rollout/reward", "episode/return", "episode/length", "episode_
                  "curriculum/success_rate", "train/action_std", "train/learning_rate")
 
 
-def _commit() -> str:
+def commit_id() -> str:
     """The commit being run: ``SHC_COMMIT`` (set by the device scripts: a copied tree's
     .git can be stale), else ``git rev-parse``, else ""."""
     if os.environ.get("SHC_COMMIT"):
@@ -287,7 +287,7 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
     if main_proc and step > start_step:
         mem = peak_memory_gib()
         rec = {"date": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(t_start)),
-               "variant": cfg.get("variant", ""), "commit": _commit(),
+               "variant": cfg.get("variant", ""), "commit": commit_id(),
                "device": f"{D} x {jax.devices()[0].device_kind}", "jax": jax.__version__,
                "num_envs": B, "unroll_length": T,
                "start_step": start_step, "end_step": step,
