@@ -8,6 +8,10 @@ Variants:
   * ``ppo_shaping``: plain PPO; the env folds proximity penalties into the reward
     (``env.reward_shaping``), no comfort rewards ("PPO-RewardShaping").
   * ``ppo_lag``: like ``p3o_cbf`` but PPO-Lagrangian.
+  * ``locomotion``: ``p3o_cbf`` on obstacle-free layouts only (curriculum held at level
+    0): the shared first stage of a staged training; the methods' runs then start from
+    it with ``--config.train.init_from=runs/locomotion`` (same network; a head whose
+    shape differs, e.g. ``p3o``'s 3-cost critic, starts fresh).
   * ``smoke``: ``p3o_cbf`` with a tiny network, 4 envs and a short unroll; runs the
     real G1 env for a few steps on a CPU in a couple of minutes.
   * ``toy``: P3O on the point-mass CMDP of ``shc.envs.toy`` (no MuJoCo needed).
@@ -27,7 +31,7 @@ from __future__ import annotations
 
 import ml_collections
 
-VARIANTS = ("p3o_cbf", "p3o", "ppo_shaping", "ppo_lag", "smoke", "toy")
+VARIANTS = ("p3o_cbf", "p3o", "ppo_shaping", "ppo_lag", "locomotion", "smoke", "toy")
 G1_COSTS = ("cbf", "distance", "joint_limit", "self_collision")
 
 
@@ -109,6 +113,8 @@ def _train(**kw) -> ml_collections.ConfigDict:
     t.keep_checkpoints = 3
     t.checkpoint_env_state = True  # False: small checkpoints, envs re-reset on resume
     t.export_policy = True        # write <workdir>/policy at the end
+    t.init_from = ""              # a new run starts from this run's (or checkpoints folder's)
+                                  # latest parameters + normalizer (staged training)
     t.num_devices = 0             # devices of the data-parallel mesh (0: all, of all hosts);
                                   # num_envs is global and must divide by num_devices *
                                   # agent.num_minibatches
@@ -156,7 +162,7 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
         c.train = _train(num_envs=64, unroll_length=32, num_train_steps=150, log_every=10,
                          checkpoint_every_minutes=5.0)
     else:
-        if variant in ("p3o_cbf", "ppo_lag", "smoke"):
+        if variant in ("p3o_cbf", "ppo_lag", "smoke", "locomotion"):
             c.env = _g1_env(G1_COSTS, comfort=True, shaping=False)
         elif variant == "p3o":
             c.env = _g1_env(("distance", "joint_limit", "self_collision"), comfort=False,
@@ -169,6 +175,8 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
             c.agent.algo = "ppo"
         elif variant == "ppo_lag":
             c.agent.algo = "ppo_lag"
+        elif variant == "locomotion":
+            c.env.curriculum.max_level = 0.0
         elif variant == "smoke":
             c.agent.network = _network(point_hidden=(16,), lidar_embed=16, gru_size=16,
                                        actor_hidden=(32,), critic_hidden=(32,),

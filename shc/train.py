@@ -194,6 +194,7 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
                                  max_to_keep=int(t.keep_checkpoints),
                                  include_env_state=bool(t.checkpoint_env_state))
     key = jax.random.PRNGKey(int(t.seed))
+    init_from = ""  # "<source checkpoints>@<step>" when a new run warm-starts
     if ckpt.latest_step() is not None:
         template = jax.eval_shape(learner.init, key)
         state = ckpt.restore(template, cfg, learner.spec, shardings=learner.state_shardings)
@@ -208,6 +209,13 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
         state = learner.init(key)
         log(f"initialized {cfg.get('variant', '')} run: {B} envs x {T} steps, "
             f"algo {cfg.agent.algo}, costs {learner.cost_names}")
+        if str(t.get("init_from", "")):
+            state, report = ckpt_lib.warm_start(state, str(t.init_from), learner.spec)
+            init_from = f"{report['source']}@{report['step']}"
+            log(f"parameters and normalizer from {init_from}: {report['copied']} leaves "
+                f"copied, {len(report['fresh'])} kept fresh"
+                + (f" ({', '.join(report['fresh'][:6])}{' ...' if len(report['fresh']) > 6 else ''})"
+                   if report["fresh"] else ""))
 
     if main_proc:
         from tensorboardX import SummaryWriter
@@ -298,7 +306,7 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
                "env_steps_per_s": (round(sorted(sps_windows)[len(sps_windows) // 2])
                                    if sps_windows else None),
                "peak_mem_gib": None if mem is None else round(mem, 2),
-               "stopped_by_signal": bool(stopped)}
+               "stopped_by_signal": bool(stopped), "init_from": init_from}
         for k in CHUNK_METRICS + tuple(f"rollout/cost/{n}" for n in learner.cost_names):
             v = last_m.get(k)
             rec[k] = round(v, 5) if v is not None and math.isfinite(v) else None

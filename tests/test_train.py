@@ -79,6 +79,48 @@ def test_collect_then_update_equals_train_step(setup):
                                rtol=1e-5)
 
 
+def test_warm_start_copies_matching_parameters_only(setup, tmp_path):
+    # Stage 1 (the module's toy learner) -> stage 2 with other critic widths: actor,
+    # encoder, GRU and normalizer come from stage 1; the critics, the optimizer, the
+    # counters and the envs are the new run's own.
+    cfg, env, learner = setup
+    a = learner.init(jax.random.PRNGKey(11))
+    for _ in range(2):
+        a, _ = learner.train_step(a)
+    ckpt_lib.Checkpointer(str(tmp_path / "stage1" / "checkpoints")).save(2, a, cfg, learner.spec)
+    cfg2 = copy.deepcopy(cfg)
+    with cfg2.unlocked():
+        cfg2.agent.network.critic_hidden = (32,)
+    learner2 = learner_lib.make_learner(env, cfg2)
+    fresh = learner2.init(jax.random.PRNGKey(12))
+    b, report = ckpt_lib.warm_start(fresh, str(tmp_path / "stage1"), learner2.spec)
+    assert report["step"] == 2 and report["copied"] > 0
+    assert report["fresh"] and all("critic" in p for p in report["fresh"]), report["fresh"]
+    _leaves_equal(b.params["actor"], a.params["actor"])
+    _leaves_equal(b.params["gru"], a.params["gru"])
+    _leaves_equal(b.normalizer, a.normalizer)
+    _leaves_equal(b.params["reward_critic"], fresh.params["reward_critic"])
+    _leaves_equal(b.opt_state, fresh.opt_state)
+    assert int(b.train_steps) == 0
+    b, _ = learner2.train_step(b)  # the warm-started state trains
+    with pytest.raises(CheckpointError, match="no such folder"):
+        ckpt_lib.warm_start(fresh, str(tmp_path / "nowhere"), learner2.spec)
+    spec = dict(learner2.spec, observation_spec={"proprio": [[3], "float32"]})
+    with pytest.raises(CheckpointError, match="observation spec"):
+        ckpt_lib.warm_start(fresh, str(tmp_path / "stage1"), spec)
+    # through the trainer: a new run with train.init_from says so and logs it per chunk
+    from shc import train as train_lib
+    with cfg2.unlocked():
+        cfg2.train.init_from = str(tmp_path / "stage1")
+        cfg2.train.num_train_steps = 1
+        cfg2.train.export_policy = False
+    lines = []
+    train_lib.train(cfg2, str(tmp_path / "stage2"), log=lines.append)
+    assert any(x.startswith("parameters and normalizer from") for x in lines), lines
+    with open(tmp_path / "stage2" / "chunks.jsonl") as f:
+        assert json.loads(f.readline())["init_from"].endswith("checkpoints@2")
+
+
 def test_exact_resume_bit_for_bit(setup, tmp_path):
     cfg, env, learner = setup
     key = jax.random.PRNGKey(7)

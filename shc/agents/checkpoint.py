@@ -396,6 +396,66 @@ class Checkpointer:
         return parallel.put(host, shardings(host) if callable(shardings) else shardings)
 
 
+def warm_start(state, source: str, spec: Mapping, step: int | None = None):
+    """A fresh TrainState whose network parameters and observation normalizer come from
+    another run's checkpoint (``train.init_from``): stage 2 of a staged training starts
+    from stage 1's policy with its own optimizer, counters, envs and curriculum.
+
+    Args:
+      state: the new run's initial TrainState (from ``learner.init``).
+      source: a run folder (with ``checkpoints/``) or a checkpoints folder.
+      spec: the new learner's ``spec``; its observation spec must equal the source's.
+      step: the source checkpoint (default: its latest).
+    Returns: (state, report) where report = {"source", "step", "copied": n,
+      "fresh": [paths of parameters kept at their initialization: a layer (the
+      leaves of one module, e.g. kernel and bias) is copied only if the source has
+      every one of its leaves with the same path, shape and dtype]}.
+    Raises CheckpointError if the observation specs differ, or if no parameter matches.
+    """
+    src = os.path.join(source, "checkpoints")
+    src = src if os.path.isdir(src) else source
+    if not os.path.isdir(src):
+        raise CheckpointError(f"train.init_from={source!r}: no such folder")
+    ck = Checkpointer(src, include_env_state=False, read_only=True)
+    meta, values = ck.restore_arrays(step)
+    where = f"train.init_from checkpoint {ck.directory}/{meta.get('step')}"
+    a = meta.get("spec", {}).get("observation_spec")
+    b = json.loads(json.dumps(spec)).get("observation_spec")
+    if a != b:
+        raise CheckpointError(f"{where}: its observation spec {a} differs from this run's {b}")
+    saved = {info["path"]: (info, v) for info, v in zip(meta["leaves"], values)}
+    flat, treedef = jax.tree_util.tree_flatten_with_path(state)
+    keys = [jax.tree_util.keystr(p) for p, _ in flat]
+
+    def matches(key, x):
+        info = saved.get(key, (None, None))[0]
+        cur = _leaf_info(key, x)
+        return info is not None and info["shape"] == cur["shape"] and info["dtype"] == cur["dtype"]
+
+    def module(path):  # a layer's leaves (kernel, bias) are copied together or not at all
+        return jax.tree_util.keystr(path[:-1])
+
+    ok = {}
+    for (path, x), key in zip(flat, keys):
+        m = module(path)
+        ok[m] = ok.get(m, True) and matches(key, x)
+    out, copied, fresh = [], 0, []
+    for (path, x), key in zip(flat, keys):
+        if not key.startswith((".params", ".normalizer")):
+            out.append(x)
+        elif ok[module(path)]:
+            out.append(jax.device_put(jnp.asarray(saved[key][1]), getattr(x, "sharding", None)))
+            copied += 1
+        else:
+            out.append(x)
+            fresh.append(key)
+    if not copied:
+        raise CheckpointError(f"{where}: no parameter of this run matches one of the source")
+    report = {"source": ck.directory, "step": int(meta.get("step", -1)), "copied": copied,
+              "fresh": fresh}
+    return jax.tree_util.tree_unflatten(treedef, out), report
+
+
 # --------------------------------------------------------------------------------------
 # policy export / load
 
