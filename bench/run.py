@@ -254,7 +254,6 @@ def bench_split(n, rays, repeats, variants=(), variant="p3o_cbf", add=None):
     env steps/s of a phase row = batch env steps / phase s."""
     from shc.agents import learner as learner_lib
     from shc.envs import nav
-    T = None
     rows = []
     base = {}
     for vname, ov in [("", {})] + list(variants):

@@ -51,8 +51,8 @@ both, which the wrapper guarantees).
 
 Public API: :func:`fused_point_pool` (two layers, the PointEncoder case),
 :func:`fused_point_mlp_pool` (any depth), :func:`reference_point_pool` /
-:func:`reference_point_mlp_pool` (plain JAX, same semantics) and
-:func:`point_pool` (fused kernel on GPU, reference elsewhere).
+:func:`reference_point_mlp_pool` (plain JAX, same semantics). Picking the kernel on a
+GPU and plain JAX elsewhere is ``networks.PointEncoder``'s job (``impl="pallas"``).
 """
 
 from __future__ import annotations
@@ -69,7 +69,7 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
 __all__ = ["fused_point_pool", "fused_point_mlp_pool", "reference_point_pool",
-           "reference_point_mlp_pool", "point_pool"]
+           "reference_point_mlp_pool"]
 
 _MIN_DIM = 16           # Triton: block dims and every dot dimension >= 16
 _MAX_IN = 16            # layer-1 input width, unrolled into rank-1 updates
@@ -523,13 +523,3 @@ def reference_point_mlp_pool(points, mask, layers: Sequence[tuple], *,
 def reference_point_pool(points, mask, w1, b1, w2, b2, **kwargs):
     """Plain-JAX reference of :func:`fused_point_pool`: (hmax, hsum, count)."""
     return reference_point_mlp_pool(points, mask, [(w1, b1), (w2, b2)], **kwargs)
-
-
-def point_pool(points, mask, w1, b1, w2, b2, **kwargs):
-    """The fused kernel on GPU, the plain-JAX reference on other backends
-    (``compute_dtype`` / ``precision`` are honoured by both; the other keyword
-    arguments are kernel knobs, ignored off-GPU)."""
-    if jax.default_backend() == "gpu":
-        return fused_point_pool(points, mask, w1, b1, w2, b2, interpret=False, **kwargs)
-    ref_kw = {k: kwargs[k] for k in ("compute_dtype", "precision") if k in kwargs}
-    return reference_point_pool(points, mask, w1, b1, w2, b2, **ref_kw)
