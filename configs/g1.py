@@ -169,7 +169,11 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
                             shaping=False)
         else:  # ppo_shaping: proximity folded into the reward, costs only logged
             c.env = _g1_env(G1_COSTS, comfort=False, shaping=True)
-        c.agent = _agent(G1_COSTS, network=_network(encoder_dtype="bfloat16"))
+        # Initial action std exp(-0.7) = 0.5, i.e. 0.25 rad of joint-target noise at
+        # action_scale 0.5 (unitree_rl_gym's G1: 0.8 x 0.25 = 0.2 rad; std 1 would be 0.5
+        # rad on every joint of a robot that falls within 1.2 s under zero actions).
+        c.agent = _agent(G1_COSTS, network=_network(encoder_dtype="bfloat16",
+                                                    init_log_std=-0.7))
         c.train = _train()
         if variant == "ppo_shaping":
             c.agent.algo = "ppo"
