@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import time
+import zlib
 
 import jax
 import jax.numpy as jnp
@@ -284,6 +285,43 @@ def test_load_policy_from_checkpoint_and_export(setup, saved, tmp_path):
     np.testing.assert_allclose(acts[0], outs[0][0], rtol=1e-5, atol=1e-6)
     with pytest.raises(CheckpointError):
         load_policy(str(tmp_path))
+
+
+def test_policy_export_holds_the_actor_only(setup, saved, tmp_path):
+    """The export drops the critics; a format-1 export (all params) still loads."""
+    import flax.serialization
+
+    from shc.agents.networks import ACTOR_PARAMS
+
+    cfg, env, learner = setup
+    _, host = saved
+    out = ckpt_lib.export_policy(str(tmp_path / "v2"), host.params, host.normalizer, cfg,
+                                 learner.spec)
+    blob = open(os.path.join(out, ckpt_lib.POLICY_FILE), "rb").read()
+    assert set(flax.serialization.msgpack_restore(blob)["params"]) == set(ACTOR_PARAMS)
+    assert {"reward_critic", "cost_critic"} <= set(host.params)
+    # a version-1 export, as written before: every parameter
+    v1 = tmp_path / "v1"
+    v1.mkdir()
+    blob1 = flax.serialization.to_bytes(jax.device_get(
+        {"params": host.params, "normalizer": host.normalizer}))
+    meta = json.load(open(os.path.join(out, ckpt_lib.POLICY_META)))
+    meta.update(format_version=1, crc32=zlib.crc32(blob1) & 0xFFFFFFFF)
+    (v1 / ckpt_lib.POLICY_FILE).write_bytes(blob1)
+    (v1 / ckpt_lib.POLICY_META).write_text(json.dumps(meta))
+    obs = jax.tree.map(lambda x: x[0], host.rollout.env_state.obs)
+    acts = []
+    for src in (out, str(v1)):
+        policy, params, carry = load_policy(src)
+        assert set(params["params"]) == set(ACTOR_PARAMS)
+        acts.append(np.asarray(jax.jit(policy)(params, carry, obs)[0]))
+    np.testing.assert_array_equal(acts[0], acts[1])
+    # a wrong-shaped array is named, not silently accepted
+    bad = jax.tree.map(np.asarray, jax.device_get(host.params))
+    bad = dict(bad, log_std=np.zeros(env.action_size + 1, np.float32))
+    ckpt_lib.export_policy(str(tmp_path / "bad"), bad, host.normalizer, cfg, learner.spec)
+    with pytest.raises(CheckpointError, match="does not match its config"):
+        load_policy(str(tmp_path / "bad"))
 
 
 def test_p3o_learns_toy_cmdp(setup):

@@ -36,7 +36,8 @@ so a checkpoint from N devices resumes on M. Multi-host restores need the
 checkpoint directory on a file system every process can read.
 
 Policy export (:func:`export_policy`, :func:`load_policy`): ``policy.msgpack``
-(params + normalizer, flax.serialization) and ``policy.json`` (config + spec),
+(the actor's params, ``networks.ACTOR_PARAMS``, + normalizer, flax.serialization;
+no critics, so a G1 policy is 3.9 MB, not 6.6 MB) and ``policy.json`` (config + spec),
 each written to a temporary file and renamed into place (by the caller on process
 0 only, see ``shc.train``).
 """
@@ -56,7 +57,8 @@ import numpy as np
 from shc import parallel
 
 FORMAT_VERSION = 1
-EXPORT_FORMAT_VERSION = 1
+EXPORT_FORMAT_VERSION = 2  # 2: actor params only (1: all params, still read)
+EXPORT_READABLE = (1, 2)
 POLICY_FILE = "policy.msgpack"
 POLICY_META = "policy.json"
 MANIFEST = "shc_files.json"
@@ -461,10 +463,13 @@ def warm_start(state, source: str, spec: Mapping, step: int | None = None):
 
 
 def export_policy(directory: str, params, normalizer, cfg, spec: Mapping) -> str:
-    """Write an inference-only export (params + normalizer + config/spec JSON)."""
+    """Write an inference-only export (actor params + normalizer + config/spec JSON)."""
+    from shc.agents.networks import ACTOR_PARAMS
+
     os.makedirs(directory, exist_ok=True)
+    actor = {k: v for k, v in params.items() if k in ACTOR_PARAMS}
     blob = flax.serialization.to_bytes(
-        parallel.to_host({"params": params, "normalizer": normalizer}))
+        parallel.to_host({"params": actor, "normalizer": normalizer}))
     meta = {"format_version": EXPORT_FORMAT_VERSION, "config": config_to_dict(cfg),
             "spec": json.loads(json.dumps(spec)), "normalizer_keys": sorted(normalizer or {}),
             "crc32": zlib.crc32(blob) & 0xFFFFFFFF}
@@ -488,9 +493,15 @@ def _networks_from_meta(meta: Mapping):
         if not agent.get("normalize_obs", True):
             norm_keys = ()
         norm_keys = [k for k in norm_keys if k not in ("lidar", "lidar_mask")]
-    template = {"params": jax.eval_shape(networks.init, jax.random.PRNGKey(0)),
+    full = jax.eval_shape(networks.init, jax.random.PRNGKey(0))
+    template = {"params": {k: v for k, v in full.items() if k in nets_lib.ACTOR_PARAMS},
                 "normalizer": norm_lib.init_normalizer(obs_spec, norm_keys)}
     return networks, template, float(agent.get("obs_clip", 5.0))
+
+
+def _check_shape(want, got):
+    if tuple(want.shape) != tuple(np.shape(got)):
+        raise ValueError(f"an array has shape {np.shape(got)}, the config implies {want.shape}")
 
 
 def _find_checkpoint_dir(path: str) -> str | None:
@@ -526,16 +537,20 @@ def load_policy(checkpoint_dir: str, step: int | None = None):
                 blob = f.read()
         except (OSError, ValueError) as e:
             raise CheckpointError(f"policy export {path} is corrupted or unreadable: {e}") from e
-        if meta.get("format_version") != EXPORT_FORMAT_VERSION:
+        if meta.get("format_version") not in EXPORT_READABLE:
             raise CheckpointError(f"policy export {path} has format_version "
-                                  f"{meta.get('format_version')}, expected "
-                                  f"{EXPORT_FORMAT_VERSION}")
+                                  f"{meta.get('format_version')}, expected one of "
+                                  f"{EXPORT_READABLE}")
         if (zlib.crc32(blob) & 0xFFFFFFFF) != meta.get("crc32"):
             raise CheckpointError(f"policy export {path} is corrupted: checksum mismatch")
         networks, template, obs_clip = _networks_from_meta(meta)
         try:
-            params = flax.serialization.from_bytes(
-                jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), template), blob)
+            state = flax.serialization.msgpack_restore(blob)
+            state["params"] = {k: v for k, v in state["params"].items()
+                               if k in template["params"]}  # version 1 also held critics
+            params = flax.serialization.from_state_dict(
+                jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), template), state)
+            jax.tree.map(_check_shape, template, params)
         except Exception as e:  # noqa: BLE001
             raise CheckpointError(f"policy export {path} does not match its config: {e}") from e
     else:

@@ -649,7 +649,8 @@ def make_train_step(env, cfg):
 def make_policy_fn(networks: nets_lib.Networks, obs_clip: float = 5.0):
     """Deterministic policy ``policy(params, carry, obs) -> (action, carry)``.
 
-    ``params = {"params": network params, "normalizer": normalizer state}``; ``obs`` is a
+    ``params = {"params": network params (the actor's suffice), "normalizer": normalizer
+    state}``; ``obs`` is a
     single observation dict (or batched, with a carry of matching leading dims). Pass
     ``networks.init_carry()`` at every episode start. Pure and jittable.
     """
@@ -658,7 +659,7 @@ def make_policy_fn(networks: nets_lib.Networks, obs_clip: float = 5.0):
         obs_n = norm_lib.normalize(params["normalizer"], obs, obs_clip)
         batch = jnp.shape(obs["proprio"])[:-2]
         out, carry = networks.apply_step(params["params"], obs_n, carry,
-                                         jnp.zeros(batch, jnp.float32))
+                                         jnp.zeros(batch, jnp.float32), critics=False)
         return out["mean"], carry
 
     return policy

@@ -261,7 +261,7 @@ class ActorCritic(nn.Module):
     encoder_kernel: tuple = ()      # (name, value) knobs of the fused kernel
 
     @nn.compact
-    def __call__(self, obs: Mapping[str, jax.Array], carry, first):
+    def __call__(self, obs: Mapping[str, jax.Array], carry, first, critics: bool = True):
         """Run a time-major sequence.
 
         Args:
@@ -270,10 +270,12 @@ class ActorCritic(nn.Module):
             before the first step of the sequence.
           first: [T, *batch] 0/1, episode-start flags (the carry is zeroed before
             a step whose flag is set).
+          critics: False runs the actor only (its parameters suffice: the inference
+            export, :data:`ACTOR_PARAMS`).
         Returns:
           (out, carry): out has "mean" f32 [T, *batch, A], "log_std" f32 [A],
-          "value" f32 [T, *batch], "cost_value" f32 [T, *batch, m]; carry is the
-          carry after the last step.
+          and with ``critics`` "value" f32 [T, *batch], "cost_value" f32
+          [T, *batch, m]; carry is the carry after the last step.
         """
         lead = jnp.shape(first)
         proprio_hist = obs["proprio"].astype(jnp.float32)
@@ -310,6 +312,8 @@ class ActorCritic(nn.Module):
         log_std = self.param("log_std", nn.initializers.constant(self.init_log_std),
                              (self.action_size,))
         log_std = jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
+        if not critics:
+            return {"mean": mean, "log_std": log_std}, new_carry
 
         k = int(self.critic_proprio_frames)
         critic_feats = [proprio_hist[..., -k:, :].reshape(lead + (-1,))] if k > 0 else list(feats)
@@ -324,6 +328,10 @@ class ActorCritic(nn.Module):
                          name="cost_critic")(critic_in)[..., : self.num_costs]
         out = {"mean": mean, "log_std": log_std, "value": value[..., 0], "cost_value": cost_value}
         return out, new_carry
+
+
+# What the actor reads (``critics=False``): the inference export keeps only these.
+ACTOR_PARAMS = ("point_encoder", "gru", "actor", "log_std")
 
 
 # ----------------------------------------------------------------------------------
@@ -380,17 +388,17 @@ class Networks:
         obs = self.dummy_obs((2, 1))
         return self.module.init(key, obs, self.init_carry((1,)), jnp.ones((2, 1)))["params"]
 
-    def apply(self, params, obs, carry, first):
+    def apply(self, params, obs, carry, first, critics: bool = True):
         """Sequence form, see :meth:`ActorCritic.__call__`."""
-        return self.module.apply({"params": params}, obs, carry, first)
+        return self.module.apply({"params": params}, obs, carry, first, critics)
 
-    def apply_step(self, params, obs, carry, first):
+    def apply_step(self, params, obs, carry, first, critics: bool = True):
         """One step: obs leaves [*batch, *shape], carry [*batch, G], first [*batch].
 
         Returns (out, carry) with out leaves of shape [*batch, ...] (log_std [A]).
         """
         obs_t = jax.tree.map(lambda x: x[None], dict(obs))
-        out, carry = self.apply(params, obs_t, carry, jnp.asarray(first)[None])
+        out, carry = self.apply(params, obs_t, carry, jnp.asarray(first)[None], critics)
         out = {k: (v if k == "log_std" else v[0]) for k, v in out.items()}
         return out, carry
 
