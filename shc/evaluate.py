@@ -188,6 +188,98 @@ def mjx_rollout(env, env_params, policy_fn, policy_params, init_carry, layout, k
     return metrics_lib.Trajectory(start_xy=layout.start[:2], **rec)
 
 
+def joystick_rollout(env, env_params, policy_fn, policy_params, init_carry, layout, key,
+                     num_steps: int) -> dict:
+    """One flat-ground joystick trial (``scenarios.joystick_layout``): the env samples
+    the commands. Records per step the command the policy acted on, the body-frame
+    base velocity and yaw rate after the step, and the running / fall flags; the
+    episode ends at a fall or a physics divergence and stays ended."""
+    from shc.envs import nav
+
+    state = env.reset_to_layout(env_params, key, layout)
+
+    def body(c, _):
+        st, carry, done = c
+        alive = ~done
+        action, n_carry = policy_fn(policy_params, carry, st.obs)
+        ns = env.step(env_params, st, action)
+        rec = dict(cmd=st.info.command,
+                   lin_vel=nav.body_velocity(ns.data.qpos, ns.data.qvel)[:2],
+                   yaw_rate=ns.data.qvel[5], alive=alive,
+                   fall=alive & (ns.metrics["fall"] > 0),
+                   diverged=alive & (ns.metrics["nan_reset"] > 0))
+        ended = (ns.metrics["fall"] > 0) | (ns.metrics["nan_reset"] > 0)
+        st = _tree_where(alive, ns, st)
+        carry = _tree_where(alive, n_carry, carry)
+        return (st, carry, done | (alive & ended)), rec
+
+    _, rec = jax.lax.scan(body, (state, init_carry, jnp.zeros((), bool)), None,
+                          length=num_steps)
+    return rec
+
+
+def make_joystick_sweep(env, policy_fn: Callable, num_steps: int, settle_steps: int,
+                        mesh=None) -> Callable:
+    """``sweep(env_params, policy_params, init_carry, layouts, keys) -> metrics {name:
+    [N]}`` (fall, diverged, episode_time, lin_vel_error, yaw_rate_error,
+    tracked_steps, command_speed), jitted, the trials split over ``mesh``."""
+    dt = float(env.cfg.ctrl_dt)
+
+    def one(env_params, policy_params, init_carry, layout, key):
+        r = joystick_rollout(env, env_params, policy_fn, policy_params, init_carry, layout,
+                             key, num_steps)
+        m = metrics_lib.tracking_errors(r["cmd"], r["lin_vel"], r["yaw_rate"], r["alive"],
+                                        settle_steps)
+        alive = r["alive"]
+        speed = jnp.linalg.norm(r["cmd"][:, :2], axis=-1)
+        m.update(fall=jnp.any(r["fall"]), diverged=jnp.any(r["diverged"]),
+                 episode_time=metrics_lib.episode_time(alive, dt),
+                 command_speed=jnp.sum(jnp.where(alive, speed, 0.0))
+                 / jnp.maximum(jnp.sum(alive), 1))
+        return m
+
+    return sharded_vmap(one, (None, None, None, 0, 0), mesh)
+
+
+JOYSTICK_METRICS = ("fall", "diverged", "episode_time", "lin_vel_error", "yaw_rate_error",
+                    "tracked_steps", "command_speed")
+JOYSTICK_SETTLE_S = 1.0  # seconds after a command change left out of the tracking errors
+
+
+def run_joystick(policy: Policy, trials: int, seed: int, *, log=print, mesh=None) -> dict:
+    """The gait check of one MJX policy: ``trials`` flat-ground joystick episodes of
+    ``scenarios.JOYSTICK_TIME_S`` at nominal env params (commands from the env's
+    ``cmd_*`` ranges, resampled every ``cmd_resample`` steps). Returns per-trial
+    metrics {name: np.ndarray [trials]}."""
+    from shc.envs import nav
+
+    dt = float(policy.env_cfg.ctrl_dt)
+    num_steps = int(round(scen.JOYSTICK_TIME_S / dt))
+    env = nav.NavEnv(eval_env_config(policy.env_cfg, num_steps))
+    keys = scen.joystick_keys(seed, trials)
+    layouts = jax.vmap(lambda k: scen.joystick_layout(k, env.slot_kinds))(keys)
+    reset_keys = jax.vmap(lambda k: jax.random.fold_in(k, RESET_SALT))(keys)
+    t0 = time.time()
+    sweep = make_joystick_sweep(env, policy.policy_fn, num_steps,
+                                int(round(JOYSTICK_SETTLE_S / dt)), mesh=mesh)
+    m = jax.device_get(sweep(eval_params(env), policy.params, policy.init_carry, layouts,
+                             reset_keys))
+    log(f"[eval] {policy.name}: {trials} joystick trials x {num_steps} steps in "
+        f"{time.time() - t0:.1f} s")
+    return {k: np.asarray(v) for k, v in m.items()}
+
+
+def summarize_joystick(m: dict) -> dict:
+    out = {"trials": int(len(m["fall"])), "fall_rate": float(np.mean(m["fall"])),
+           "diverged_rate": float(np.mean(m["diverged"]))}
+    for k in ("episode_time", "lin_vel_error", "yaw_rate_error", "command_speed"):
+        v = np.asarray(m[k], np.float64)
+        fin = v[np.isfinite(v)]
+        out[k] = {"mean": _num(fin.mean()) if len(fin) else None,
+                  "std": _num(fin.std()) if len(fin) else None, "count": int(len(fin))}
+    return out
+
+
 def sharded_vmap(one: Callable, in_axes: Sequence, mesh=None) -> Callable:
     """``jax.jit(jax.vmap(one, in_axes))`` with the batch (trial) axis split over ``mesh``
     (default: all devices of this process). ``in_axes`` entries are 0 (batched) or None
@@ -395,15 +487,23 @@ def _index(tree, i):
 def evaluate(policies: Sequence[Policy], scenarios: Sequence[str], *, trials: int = 30,
              ablation_runs: int = 10, seed: int = 0, max_steps: int | None = None,
              goal_speed: float = DEFAULT_GOAL_SPEED, env_cfg=None, out_dir: str | None = None,
-             plot_trials: int = 4, log=print, num_devices: int = 0) -> dict:
+             plot_trials: int = 4, log=print, num_devices: int = 0,
+             joystick_trials: int = 0) -> dict:
     """Runs every policy on the same layouts; returns (and writes) the results dict.
-    The trials are split over ``num_devices`` devices of this process (0 = all)."""
+    The trials are split over ``num_devices`` devices of this process (0 = all).
+    ``joystick_trials`` > 0 adds the gait check of every MJX policy
+    (:func:`run_joystick`; results under ``results[policy]["joystick"]``)."""
     for s in scenarios:
         if s not in scen.SCENARIOS:
             raise ValueError(f"unknown scenario {s!r}; known scenarios: "
                              f"{', '.join(scen.SCENARIOS)}")
     if not policies:
         raise ValueError("no policy to evaluate: give --checkpoint and/or --policy scripted")
+    if not scenarios and joystick_trials <= 0:
+        raise ValueError("nothing to evaluate: no scenario and no joystick trials")
+    if joystick_trials > 0 and not any(p.kind == "mjx" for p in policies):
+        raise ValueError("joystick trials need a checkpoint policy (scripted planners do not "
+                         "walk)")
     names = [p.name for p in policies]
     if len(set(names)) != len(names):
         raise ValueError(f"policy names must be unique: {names}")
@@ -413,11 +513,20 @@ def evaluate(policies: Sequence[Policy], scenarios: Sequence[str], *, trials: in
     mesh = parallel.make_mesh(num_devices, jax.local_devices())
     slot_kinds = slot_kinds_of(env_cfg)
     batch = make_batch(scenarios, trials, ablation_runs, seed, slot_kinds,
-                       float(env_cfg.ctrl_dt), max_steps)
-    layouts_np = jax.device_get(batch.layouts)
+                       float(env_cfg.ctrl_dt), max_steps) if scenarios else None
+    layouts_np = jax.device_get(batch.layouts) if batch else None
 
     results, trajs = {}, {}
     for p in policies:
+        results[p.name] = {}
+        if p.kind == "mjx" and joystick_trials > 0:
+            m = run_joystick(p, joystick_trials, seed, log=log, mesh=mesh)
+            results[p.name]["joystick"] = {
+                "summary": summarize_joystick(m),
+                "trials": [{k: _num(m[k][i]) for k in JOYSTICK_METRICS}
+                           for i in range(joystick_trials)]}
+        if batch is None:
+            continue
         traj, m = run_policy(p, batch, goal_speed=goal_speed, env_cfg=env_cfg, log=log,
                              mesh=mesh)
         trajs[p.name] = traj
@@ -428,12 +537,16 @@ def evaluate(policies: Sequence[Policy], scenarios: Sequence[str], *, trials: in
             per[s] = {"summary": summarize(ms),
                       "trials": [{k: _num(ms[k][i]) for k in metrics_lib.METRIC_NAMES}
                                  for i in range(sl.stop - sl.start)]}
-        results[p.name] = per
+        results[p.name].update(per)
 
     out = {
         "settings": {"seed": seed, "trials": trials, "ablation_runs": ablation_runs,
                      "goal_speed": goal_speed, "ctrl_dt": float(env_cfg.ctrl_dt),
-                     "max_steps": batch.limit_steps, "scenarios": list(scenarios),
+                     "max_steps": batch.limit_steps if batch else {},
+                     "scenarios": list(scenarios),
+                     "joystick_trials": int(joystick_trials),
+                     "joystick_time_s": scen.JOYSTICK_TIME_S,
+                     "joystick_settle_s": JOYSTICK_SETTLE_S,
                      "unsafe_distance": metrics_lib.UNSAFE_DISTANCE,
                      "comfort_distance": metrics_lib.COMFORT_DISTANCE},
         "policies": {p.name: {"kind": p.kind, "source": p.source,
@@ -443,7 +556,7 @@ def evaluate(policies: Sequence[Policy], scenarios: Sequence[str], *, trials: in
                           "layouts": [_layout_record(_index(layouts_np, i))
                                       for i in range(batch.slices[s].start,
                                                      batch.slices[s].stop)]}
-                      for s in scenarios},
+                      for s in scenarios} if batch else {},
         "results": results,
     }
     table = markdown_tables(out)
@@ -457,7 +570,8 @@ def evaluate(policies: Sequence[Policy], scenarios: Sequence[str], *, trials: in
         out["plots"] = plot_trajectories(out_dir, batch, layouts_np, trajs,
                                          [p.name for p in policies],
                                          goal_radius=float(env_cfg.goal_radius),
-                                         num_trials=plot_trials, dt=float(env_cfg.ctrl_dt))
+                                         num_trials=plot_trials,
+                                         dt=float(env_cfg.ctrl_dt)) if batch else []
     return out
 
 
@@ -502,6 +616,23 @@ def markdown_tables(out: dict) -> str:
             lines.append(f"| {p} | {_sec(sm['time_unsafe'])} | {_sec(sm['time_uncomfortable'])}"
                          f" | {_pct(sm['success_rate'])} |")
         lines.append("")
+    joy = [p for p in pols if "joystick" in res[p]]
+    if joy:
+        st = out["settings"]
+        lines += [f"### Gait: flat-ground joystick episodes ({st['joystick_trials']} x "
+                  f"{st['joystick_time_s']:.0f} s, commands resampled by the env; tracking "
+                  f"errors leave out {st['joystick_settle_s']:.1f} s after each command "
+                  "change)", "",
+                  "| Policy | Falls | Time walked s | Lin. vel. error m/s | "
+                  "Yaw-rate error rad/s | Mean commanded speed m/s |", "|---|---|---|---|---|---|"]
+        for p in joy:
+            sm = res[p]["joystick"]["summary"]
+            lines.append(f"| {p} | {_pct(sm['fall_rate'])} | {_val(sm['episode_time'], '{:.1f}')}"
+                         f" | {_val(sm['lin_vel_error'])} | {_val(sm['yaw_rate_error'])} | "
+                         f"{_val(sm['command_speed'])} |")
+        lines.append("")
+    if not scs:
+        return "\n".join(lines) + "\n"
     lines += ["### Details (means over trials; time to goal over successful trials)", "",
               "| Scenario | Policy | Success | Collision | Fall | Timeout | Unsafe s | "
               "Uncomf. s | Min D_obs m | Time to goal s | Path m | Speed m/s | "
@@ -612,6 +743,8 @@ def plot_trajectories(out_dir: str, batch: Batch, layouts, trajs: dict, policy_n
 def parse_scenarios(spec: str) -> list[str]:
     if spec.strip() == "all":
         return list(scen.SCENARIOS)
+    if spec.strip() == "none":
+        return []
     names = [s.strip() for s in spec.split(",") if s.strip()]
     for s in names:
         scen._check_name(s)  # noqa: SLF001
@@ -626,8 +759,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--policy", action="append", default=[],
                     choices=("scripted",) + scripted.PLANNERS,
                     help="scripted reference(s): 'scripted' = potential_field and blind")
-    ap.add_argument("--scenarios", default="all", help="all | comma-separated names "
+    ap.add_argument("--scenarios", default="all", help="all | none | comma-separated names "
                     f"({', '.join(scen.SCENARIOS)})")
+    ap.add_argument("--joystick", type=int, default=0, metavar="N",
+                    help="also run N flat-ground joystick episodes per checkpoint policy "
+                         f"({scen.JOYSTICK_TIME_S:.0f} s each: falls, velocity tracking)")
     ap.add_argument("--trials", type=int, default=30)
     ap.add_argument("--ablation-runs", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
@@ -656,7 +792,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     out = evaluate(policies, scenarios, trials=args.trials, ablation_runs=args.ablation_runs,
                    seed=args.seed, max_steps=args.max_steps, goal_speed=args.goal_speed,
                    out_dir=args.out, plot_trials=args.plot_trials,
-                   num_devices=args.num_devices)
+                   num_devices=args.num_devices, joystick_trials=args.joystick)
     print(out["markdown"])
     print(f"wrote {os.path.join(args.out, 'results.json')}, "
           f"{os.path.join(args.out, 'results.md')} and {len(out.get('plots', []))} plot(s)")

@@ -29,6 +29,11 @@ Definitions (one each; the paper's Table I uses the first two):
 * ``accel_rms`` / ``jerk_rms``: RMS norm of the base acceleration (first difference
   of ``vel`` / dt) and jerk (second difference / dt^2) over consecutive running steps
   (0 when there are too few);
+* velocity tracking (:func:`tracking_errors`, the flat-ground joystick episodes of
+  ``shc.evaluate --joystick``): mean ``||cmd_xy - v_xy||`` (body-frame base linear
+  velocity against the commanded one, m/s) and mean ``|cmd_yaw - w_z|`` (rad/s), over
+  the running steps that are at least ``settle_steps`` after the last command
+  change (a step change of the command cannot be tracked at once);
 * outcome (:func:`outcome`): ``success`` = goal reached before the time limit with no
   robot-obstacle contact and no fall; otherwise exactly one of ``collision``,
   ``fall``, ``diverged`` (physics NaN) or ``timeout`` (time ran out / never reached).
@@ -137,6 +142,32 @@ def jerk_rms(vel, alive, dt) -> jax.Array:
     n = jnp.sum(valid)
     sq = jnp.sum(jnp.where(valid, jnp.sum(jerk ** 2, -1), 0.0))
     return jnp.sqrt(sq / jnp.maximum(n, 1))
+
+
+def tracking_errors(cmd, lin_vel, yaw_rate, alive, settle_steps: int) -> dict:
+    """Velocity-tracking errors of one trial.
+
+    Args:
+      cmd: f32 [T, 3] the command the policy acted on at step t (x, y m/s body frame;
+        yaw rate rad/s); lin_vel: f32 [T, 2] body-frame base velocity after step t;
+        yaw_rate: f32 [T] base yaw rate after step t; alive: bool [T];
+      settle_steps: steps after a command change (and after the start) left out.
+    Returns:
+      {"lin_vel_error": m/s, "yaw_rate_error": rad/s (NaN when no step counts),
+       "tracked_steps": i32 number of steps that counted}.
+    """
+    c = _f(cmd)
+    t = jnp.arange(c.shape[0])
+    changed = jnp.concatenate([jnp.ones((1,), bool), jnp.any(c[1:] != c[:-1], -1)])
+    last_change = jax.lax.cummax(jnp.where(changed, t, 0))
+    valid = jnp.asarray(alive, bool) & (t - last_change >= settle_steps)
+    n = jnp.sum(valid)
+    lin = jnp.linalg.norm(c[:, :2] - _f(lin_vel), axis=-1)
+    yaw = jnp.abs(c[:, 2] - _f(yaw_rate))
+    mean = lambda e: jnp.where(n > 0, jnp.sum(jnp.where(valid, e, 0.0)) / jnp.maximum(n, 1),  # noqa: E731
+                               jnp.nan)
+    return {"lin_vel_error": mean(lin), "yaw_rate_error": mean(yaw),
+            "tracked_steps": n.astype(jnp.int32)}
 
 
 def outcome(alive, reached, collision, fall, diverged=None) -> dict:

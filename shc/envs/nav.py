@@ -580,6 +580,12 @@ def _finite_or_zero(x):
     return jnp.where(jnp.all(jnp.isfinite(x)), x, jnp.zeros_like(x))
 
 
+def body_velocity(qpos, qvel) -> jax.Array:
+    """Base linear velocity in the body frame (f32 [3]) from free-joint qpos / qvel: what
+    ``tracking_lin_vel`` compares with the command."""
+    return _quat_to_mat(qpos[3:7]).T @ qvel[:3]
+
+
 def _quat_to_mat(q):
     w, x, y, z = q[0], q[1], q[2], q[3]
     return jnp.array([

@@ -134,6 +134,25 @@ def training_layout(key, slot_kinds, cfg, difficulty) -> Layout:
                   joystick=joystick)
 
 
+JOYSTICK_TIME_S = 20.0  # the gait check: flat-ground joystick episodes of this length
+
+
+def joystick_layout(key, slot_kinds=obs_lib.DEFAULT_SLOTS) -> Layout:
+    """An obstacle-free joystick episode (the env samples and resamples the commands
+    from its ``cmd_*`` params; no goal): random heading at the origin. Used by
+    ``shc.evaluate --joystick`` for the gait goal (no falls, velocity tracking)."""
+    yaw = _u(key, -jnp.pi, jnp.pi)
+    o = obs_lib.empty(tuple(slot_kinds))
+    return Layout(obstacles=o, start=jnp.array([0.0, 0.0, yaw]), goal=jnp.zeros(2),
+                  joystick=jnp.array(True))
+
+
+def joystick_keys(seed: int, num_trials: int) -> jax.Array:
+    """Per-trial keys of the joystick check (a stream unrelated to the scenarios')."""
+    base = jax.random.fold_in(jax.random.PRNGKey(seed), zlib.crc32(b"joystick") & 0x7FFFFFFF)
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(num_trials))
+
+
 # ======================================================================================
 # Evaluation scenarios
 # ======================================================================================
