@@ -7,11 +7,12 @@ import sys
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
 from shc import evaluate, metrics, scripted
-from shc.envs import geometry, scenarios
+from shc.envs import geometry, nav, scenarios
 from shc.envs import obstacles as obs_lib
 
 DT = 0.02
@@ -105,6 +106,39 @@ def test_outcome_priorities():
     assert bool(o["fall"]) and sum(bool(v) for v in o.values()) == 1
 
 
+def test_tracking_errors_by_hand():
+    """Two commands (a change at t = 4), a 2-step settle window and a dead last step:
+    only t = 2, 3 and 6 count. The other steps carry wild velocities that would show."""
+    cmd = np.array([[0.5, 0.0, 0.2]] * 4 + [[1.0, 0.0, -0.5]] * 4)
+    lin = np.full((8, 2), 9.0)
+    yaw = np.full(8, 9.0)
+    lin[2], yaw[2] = (0.2, 0.4), 0.5  # errors ||(0.3, -0.4)|| = 0.5 and 0.3
+    lin[3], yaw[3] = (0.5, 0.0), 0.2  # 0 and 0
+    lin[6], yaw[6] = (0.4, 0.8), 0.1  # ||(0.6, -0.8)|| = 1.0 and 0.6
+    alive = np.arange(8) < 7  # t = 7 is after the episode ended
+    e = metrics.tracking_errors(cmd, lin, yaw, alive, 2)
+    assert int(e["tracked_steps"]) == 3 and e["tracked_steps"].dtype == jnp.int32
+    assert float(e["lin_vel_error"]) == pytest.approx(0.5, abs=1e-6)  # (0.5 + 0 + 1) / 3
+    assert float(e["yaw_rate_error"]) == pytest.approx(0.3, abs=1e-6)  # (0.3 + 0 + 0.6) / 3
+    # settle 0: every running step counts.
+    e0 = metrics.tracking_errors(cmd, lin, yaw, np.ones(8, bool), 0)
+    assert int(e0["tracked_steps"]) == 8
+    # The same under jit + vmap (as in the sweep), trial 1 with the last change at t = 6.
+    cmd2 = cmd.copy()
+    cmd2[6:] = (0.0, 0.0, 0.0)
+    f = jax.jit(jax.vmap(lambda *a: metrics.tracking_errors(*a, 2)))
+    eb = f(np.stack([cmd, cmd2]), np.stack([lin, lin]), np.stack([yaw, yaw]),
+           np.stack([alive, alive]))
+    np.testing.assert_array_equal(eb["tracked_steps"], [3, 2])  # trial 1: t = 2, 3
+    np.testing.assert_allclose(eb["lin_vel_error"], [0.5, 0.25], atol=1e-6)
+    np.testing.assert_allclose(eb["yaw_rate_error"], [0.3, 0.15], atol=1e-6)
+    # No step counts (settle window longer than the run, or nothing ran): NaN, 0 steps.
+    for e in (metrics.tracking_errors(cmd, lin, yaw, alive, 9),
+              metrics.tracking_errors(cmd, lin, yaw, np.zeros(8, bool), 0)):
+        assert np.isnan(e["lin_vel_error"]) and np.isnan(e["yaw_rate_error"])
+        assert int(e["tracked_steps"]) == 0
+
+
 # --------------------------------------------------------------- scripted references
 # The scripted batch below, the layout test and the CLI test use the same scenarios,
 # trial counts and seed, so they share compiled programs (in process, and through the
@@ -194,6 +228,169 @@ def test_mjx_sweep_zero_action_policy(g1_env):
     assert m["time_unsafe"][1] == pytest.approx(g1_env.cfg.ctrl_dt)
     for k in ("time_unsafe", "time_uncomfortable", "path_length", "mean_speed", "accel_rms"):
         assert np.all(np.isfinite(m[k])), k
+
+
+# ------------------------------------------------------------ gait check (joystick)
+def test_body_velocity_agrees_with_mujoco(g1_env):
+    """``nav.body_velocity`` (and the yaw rate ``qvel[5]`` the gait check records) against
+    ``mj_objectVelocity`` of the pelvis in its own frame. mjOBJ_XBODY is the body frame
+    at the body origin (the free joint's anchor); mjOBJ_BODY would be the inertial frame
+    at the centre of mass, another point and orientation."""
+    m = g1_env.mj_model
+    pelvis = g1_env.info.pelvis_body_id
+    assert m.jnt_type[0] == mujoco.mjtJoint.mjJNT_FREE and m.jnt_bodyid[0] == pelvis
+    rng = np.random.default_rng(0)
+    d = mujoco.MjData(m)
+    res = np.zeros(6)
+    qpos, qvel, ref = [], [], []
+    for _ in range(3):
+        d.qpos[:] = g1_env.info.default_qpos
+        q = rng.normal(size=4)
+        d.qpos[3:7] = q / np.linalg.norm(q)
+        d.qvel[:] = rng.normal(size=m.nv)
+        mujoco.mj_forward(m, d)
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_XBODY, pelvis, res, 1)
+        qpos.append(d.qpos.copy())
+        qvel.append(d.qvel.copy())
+        ref.append(res.copy())  # [angular (3), linear (3)], body frame
+    qpos, qvel, ref = np.array(qpos), np.array(qvel), np.array(ref)
+    v = np.asarray(jax.vmap(nav.body_velocity)(jnp.asarray(qpos, jnp.float32),
+                                               jnp.asarray(qvel, jnp.float32)))
+    np.testing.assert_allclose(v, ref[:, 3:], atol=1e-5)
+    assert np.abs(v - qvel[:, :3]).max() > 0.1  # a rotated frame, not the world's
+    np.testing.assert_allclose(qvel[:, 3:6], ref[:, :3], atol=1e-9)  # yaw rate = qvel[5]
+
+
+def test_joystick_layouts_and_keys():
+    keys = scenarios.joystick_keys(0, 4)
+    np.testing.assert_array_equal(keys, scenarios.joystick_keys(0, 4))
+    np.testing.assert_array_equal(keys[:2], scenarios.joystick_keys(0, 2))
+    other = np.asarray(scenarios.joystick_keys(1, 4))
+    assert not np.any(np.all(np.asarray(keys) == other, -1))
+    assert len({tuple(k) for k in np.asarray(keys).tolist()}) == 4
+    # A stream of its own: not the keys of any scenario's trials.
+    scen_keys = np.asarray(scenarios.trial_keys("suspended", 0, 4))
+    assert not np.any(np.all(np.asarray(keys) == scen_keys, -1))
+    lay = jax.vmap(scenarios.joystick_layout)(keys)
+    assert not np.any(lay.obstacles.active)
+    assert lay.obstacles.active.shape == (4, len(obs_lib.DEFAULT_SLOTS))
+    assert np.all(lay.joystick)
+    np.testing.assert_array_equal(lay.start[:, :2], 0.0)
+    yaw = np.asarray(lay.start[:, 2])
+    assert np.all(np.abs(yaw) <= np.pi) and len(set(yaw.tolist())) == 4
+    np.testing.assert_array_equal(lay.goal, 0.0)
+    lay2 = jax.vmap(scenarios.joystick_layout)(keys)
+    np.testing.assert_array_equal(lay2.start, lay.start)
+    small = scenarios.joystick_layout(keys[0], (obs_lib.BOX, obs_lib.CAPSULE))
+    assert small.obstacles.kind.tolist() == [obs_lib.BOX, obs_lib.CAPSULE]
+    assert not np.any(small.obstacles.active) and bool(small.joystick)
+
+
+def _zero_policy(name="zero"):
+    """An MJX policy holding the default pose (zero action), in the default G1 env."""
+    def policy_fn(params, carry, obs):
+        return jnp.zeros(nav.NU) * params["scale"], carry + 1
+
+    return evaluate.Policy(name=name, kind="mjx", policy_fn=policy_fn,
+                           params={"scale": jnp.float32(1.0)}, init_carry=jnp.zeros(()),
+                           env_cfg=evaluate.default_env_config(), source="test")
+
+
+def _zero_action_reference(env, yaw, num_steps):
+    """C MuJoCo rollout of the zero action from the env's reset pose (nominal params):
+    the pelvis body-frame xy velocity and yaw rate after each control step [T, 3]."""
+    m = env.mj_model
+    d, probe = mujoco.MjData(m), mujoco.MjData(m)
+    d.qpos[:] = env.info.default_qpos
+    d.qpos[3:7] = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
+    d.ctrl[:] = env.info.default_qpos[7:]
+    d.mocap_pos[:] = np.asarray(obs_lib.parked_pos(obs_lib.empty(env.slot_kinds)))
+    res, out = np.zeros(6), []
+    for _ in range(num_steps):
+        for _ in range(env.n_substeps):
+            mujoco.mj_step(m, d)
+        probe.qpos[:], probe.qvel[:], probe.mocap_pos[:] = d.qpos, d.qvel, d.mocap_pos
+        mujoco.mj_forward(m, probe)
+        mujoco.mj_objectVelocity(m, probe, mujoco.mjtObj.mjOBJ_XBODY,
+                                 env.info.pelvis_body_id, res, 1)
+        out.append((res[3], res[4], res[2]))
+    return np.array(out)
+
+
+def test_joystick_gait_check_end_to_end(g1_env, monkeypatch, tmp_path):
+    """``evaluate(..., [], joystick_trials=2)`` with a zero-action MJX policy (the one G1
+    compile of these tests): 15-step episodes, 5 settle steps, commands either zero or
+    (0.5, 0, 0.3) (the env's ranges narrowed), errors against a C MuJoCo rollout."""
+    monkeypatch.setattr(scenarios, "JOYSTICK_TIME_S", 0.3)
+    monkeypatch.setattr(evaluate, "JOYSTICK_SETTLE_S", 0.1)
+    base_params = evaluate.eval_params
+    monkeypatch.setattr(evaluate, "eval_params", lambda env, *a, **k: base_params(
+        env, *a, **k).replace(cmd_lin_x=jnp.array([0.5, 0.5]), cmd_lin_y=jnp.zeros(2),
+                              cmd_yaw=jnp.array([0.3, 0.3]), cmd_zero_prob=jnp.array(0.5)))
+    logs = []
+    seed = 1  # draws a zero command for one trial and (0.5, 0, 0.3) for the other
+    out = evaluate.evaluate([_zero_policy()] + evaluate.scripted_policies("blind"), [],
+                            joystick_trials=2, seed=seed, out_dir=str(tmp_path), log=logs.append)
+    assert any("zero: 2 joystick trials x 15 steps" in s for s in logs)
+    st = out["settings"]
+    assert st["scenarios"] == [] and st["max_steps"] == {} and st["joystick_trials"] == 2
+    assert st["joystick_time_s"] == 0.3 and st["joystick_settle_s"] == 0.1
+    assert out["scenarios"] == {} and out["plots"] == []
+    assert out["results"]["scripted-blind"] == {}  # scripted planners do not walk
+    joy = out["results"]["zero"]["joystick"]
+    sm, trials = joy["summary"], joy["trials"]
+    assert set(out["results"]["zero"]) == {"joystick"}
+    assert len(trials) == 2 and all(set(t) == set(evaluate.JOYSTICK_METRICS) for t in trials)
+    assert sm["trials"] == 2 and 0.0 <= sm["fall_rate"] <= 1.0
+    assert sm["fall_rate"] == 0.0 and sm["diverged_rate"] == 0.0  # 0.3 s standing
+    for t in trials:
+        assert not t["fall"] and not t["diverged"]
+        assert t["episode_time"] == pytest.approx(0.3, abs=1e-6)
+        assert t["tracked_steps"] == 10  # steps 5..14
+    speeds = [t["command_speed"] for t in trials]
+    assert sorted(speeds) == pytest.approx([0.0, 0.5], abs=1e-6), speeds
+    # Reference: the same zero-action rollout in C MuJoCo from each trial's heading; a
+    # zero-action policy moves the same whatever the command.
+    yaws = np.asarray(jax.vmap(scenarios.joystick_layout)(
+        scenarios.joystick_keys(seed, 2)).start[:, 2])
+    for t, yaw in zip(trials, yaws):
+        ref = _zero_action_reference(g1_env, float(yaw), 15)[5:]
+        cmd = np.array([0.5, 0.0, 0.3]) if t["command_speed"] > 0.25 else np.zeros(3)
+        lin_ref = np.linalg.norm(cmd[:2] - ref[:, :2], axis=-1).mean()
+        yaw_ref = np.abs(cmd[2] - ref[:, 2]).mean()
+        assert t["lin_vel_error"] == pytest.approx(lin_ref, abs=2e-3)
+        assert t["yaw_rate_error"] == pytest.approx(yaw_ref, abs=2e-3)
+        if not cmd.any():  # standing still on a zero command: small errors
+            assert t["lin_vel_error"] < 0.25 and t["yaw_rate_error"] < 0.05
+    assert sm["lin_vel_error"]["mean"] == pytest.approx(
+        np.mean([t["lin_vel_error"] for t in trials]), rel=1e-5)
+    assert sm["command_speed"]["mean"] == pytest.approx(0.25, abs=1e-6)
+    md = out["markdown"]
+    assert md.startswith("### Gait: flat-ground joystick episodes (2 x")
+    assert "Success rates" not in md and "### Details" not in md
+    row = next(line for line in md.splitlines() if line.startswith("| zero |"))
+    assert row.startswith("| zero | 0% | 0.3 | ")
+    assert f"| {sm['lin_vel_error']['mean']:.2f} |" in row and row.endswith("| 0.25 |")
+    assert "scripted-blind" not in md
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert res["results"]["zero"]["joystick"]["summary"] == sm
+    assert (tmp_path / "results.md").read_text() == md
+    assert not list(tmp_path.glob("*.png"))
+
+
+def test_joystick_arguments_fail_clearly():
+    with pytest.raises(ValueError, match="nothing to evaluate: no scenario and no joystick"):
+        evaluate.evaluate([_zero_policy()], [])
+    with pytest.raises(ValueError, match="joystick trials need a checkpoint policy"):
+        evaluate.evaluate(evaluate.scripted_policies(), ["suspended"], joystick_trials=2)
+    with pytest.raises(ValueError, match="joystick trials need a checkpoint policy"):
+        evaluate.evaluate(evaluate.scripted_policies("blind"), [], joystick_trials=1)
+    assert evaluate.parse_scenarios(" none ") == []
+    with pytest.raises(ValueError, match="unknown scenario 'none'"):
+        evaluate.parse_scenarios("none,suspended")
+    args = evaluate.build_parser().parse_args(["--scenarios", "none", "--joystick", "3"])
+    assert args.joystick == 3 and evaluate.parse_scenarios(args.scenarios) == []
+    assert evaluate.build_parser().parse_args([]).joystick == 0
 
 
 # ---------------------------------------------------------------- driver and CLI
