@@ -67,6 +67,10 @@ from shc.envs import obstacles as obs_lib
 from shc.envs import scenarios as scen
 
 DEFAULT_GOAL_SPEED = 0.8
+
+
+class ArgumentError(ValueError):
+    """Bad arguments to :func:`evaluate` (the CLI prints them as ``error: ...``)."""
 RESET_SALT = 0x5EED
 
 
@@ -495,18 +499,18 @@ def evaluate(policies: Sequence[Policy], scenarios: Sequence[str], *, trials: in
     (:func:`run_joystick`; results under ``results[policy]["joystick"]``)."""
     for s in scenarios:
         if s not in scen.SCENARIOS:
-            raise ValueError(f"unknown scenario {s!r}; known scenarios: "
+            raise ArgumentError(f"unknown scenario {s!r}; known scenarios: "
                              f"{', '.join(scen.SCENARIOS)}")
     if not policies:
-        raise ValueError("no policy to evaluate: give --checkpoint and/or --policy scripted")
+        raise ArgumentError("no policy to evaluate: give --checkpoint and/or --policy scripted")
     if not scenarios and joystick_trials <= 0:
-        raise ValueError("nothing to evaluate: no scenario and no joystick trials")
+        raise ArgumentError("nothing to evaluate: no scenario and no joystick trials")
     if joystick_trials > 0 and not any(p.kind == "mjx" for p in policies):
-        raise ValueError("joystick trials need a checkpoint policy (scripted planners do not "
+        raise ArgumentError("joystick trials need a checkpoint policy (scripted planners do not "
                          "walk)")
     names = [p.name for p in policies]
     if len(set(names)) != len(names):
-        raise ValueError(f"policy names must be unique: {names}")
+        raise ArgumentError(f"policy names must be unique: {names}")
     if env_cfg is None:
         mjx = [p for p in policies if p.kind == "mjx"]
         env_cfg = mjx[0].env_cfg if mjx else default_env_config()
@@ -523,8 +527,8 @@ def evaluate(policies: Sequence[Policy], scenarios: Sequence[str], *, trials: in
             m = run_joystick(p, joystick_trials, seed, log=log, mesh=mesh)
             results[p.name]["joystick"] = {
                 "summary": summarize_joystick(m),
-                "trials": [{k: _num(m[k][i]) for k in JOYSTICK_METRICS}
-                           for i in range(joystick_trials)]}
+                "trials": [{k: (int(m[k][i]) if k == "tracked_steps" else _num(m[k][i]))
+                            for k in JOYSTICK_METRICS} for i in range(joystick_trials)]}
         if batch is None:
             continue
         traj, m = run_policy(p, batch, goal_speed=goal_speed, env_cfg=env_cfg, log=log,
@@ -789,10 +793,14 @@ def main(argv: Sequence[str] | None = None) -> dict:
     if not policies:
         raise SystemExit("error: nothing to evaluate: give --checkpoint DIR and/or "
                          "--policy scripted")
-    out = evaluate(policies, scenarios, trials=args.trials, ablation_runs=args.ablation_runs,
-                   seed=args.seed, max_steps=args.max_steps, goal_speed=args.goal_speed,
-                   out_dir=args.out, plot_trials=args.plot_trials,
-                   num_devices=args.num_devices, joystick_trials=args.joystick)
+    try:
+        out = evaluate(policies, scenarios, trials=args.trials,
+                       ablation_runs=args.ablation_runs, seed=args.seed,
+                       max_steps=args.max_steps, goal_speed=args.goal_speed, out_dir=args.out,
+                       plot_trials=args.plot_trials, num_devices=args.num_devices,
+                       joystick_trials=args.joystick)
+    except ArgumentError as e:
+        raise SystemExit(f"error: {e}") from None
     print(out["markdown"])
     print(f"wrote {os.path.join(args.out, 'results.json')}, "
           f"{os.path.join(args.out, 'results.md')} and {len(out.get('plots', []))} plot(s)")

@@ -391,6 +391,9 @@ def test_joystick_arguments_fail_clearly():
     args = evaluate.build_parser().parse_args(["--scenarios", "none", "--joystick", "3"])
     assert args.joystick == 3 and evaluate.parse_scenarios(args.scenarios) == []
     assert evaluate.build_parser().parse_args([]).joystick == 0
+    # the CLI prints them as errors, not tracebacks
+    with pytest.raises(SystemExit, match="error: joystick trials need a checkpoint policy"):
+        evaluate.main(["--policy", "blind", "--scenarios", "none", "--joystick", "2"])
 
 
 # ---------------------------------------------------------------- driver and CLI
