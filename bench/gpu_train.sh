@@ -7,7 +7,8 @@
 # Usage on the device: source .device/prelude.sh && NAME=p3o_cbf SECS=480 bash bench/gpu_train.sh [overrides]
 # VARIANT (default NAME) picks configs/g1.py:VARIANT; INIT_FROM=<run> warm-starts a new run
 # from runs/<run> (unpacked from .carry/<run>.tgz.* on a fresh machine; used only when
-# runs/NAME has no checkpoint yet).
+# runs/NAME has no checkpoint yet). EVAL_TRIALS=N runs the evaluation sweep afterwards
+# (EVAL_SCENARIOS, default all; EVAL_JOYSTICK=N adds the gait check; EVAL_NAME labels it).
 set -u
 OUT=${OUT:-/tmp/out}
 NAME=${NAME:-p3o_cbf}
@@ -38,8 +39,9 @@ jaxcache_save
 ls -la "$OUT"
 if [ -n "${EVAL_TRIALS:-}" ]; then
   t0=$(date +%s)
-  timeout -k 20 "${EVAL_SECS:-240}" python3 -m shc.evaluate --checkpoint "P3O-CBF=$RUN" \
-    --trials "$EVAL_TRIALS" --ablation-runs "${EVAL_ABLATION:-10}" --out /tmp/eval_out 2>&1 \
+  timeout -k 20 "${EVAL_SECS:-240}" python3 -m shc.evaluate --checkpoint "${EVAL_NAME:-P3O-CBF}=$RUN" \
+    --trials "$EVAL_TRIALS" --ablation-runs "${EVAL_ABLATION:-10}" \
+    --scenarios "${EVAL_SCENARIOS:-all}" --joystick "${EVAL_JOYSTICK:-0}" --out /tmp/eval_out 2>&1 \
     | grep -v -i warp | tee "$OUT/eval_$NAME.log"
   echo "evaluation sweep wall time (compile included): $(( $(date +%s) - t0 )) s" \
     | tee -a "$OUT/eval_$NAME.log"
