@@ -1,0 +1,51 @@
+"""The policies committed to the repository (``training/<run>/policy``, the latest export of
+each training run, and ``policies/<name>``, the shipped ones) load with the current code:
+their observation spec is the one their own env config builds today, the actor runs and
+gives finite actions, and each stays within the few-MB rule for files in git."""
+
+import glob
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from shc import evaluate
+from shc.agents import checkpoint as ckpt_lib
+from shc.agents import load_policy
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+COMMITTED = sorted(glob.glob(os.path.join(ROOT, "training", "*", "policy"))
+                   + glob.glob(os.path.join(ROOT, "policies", "*")))
+MAX_BYTES = 5_000_000
+
+
+def test_there_is_a_committed_policy():
+    assert COMMITTED, "no committed policy export found under training/*/policy or policies/*"
+
+
+@pytest.mark.parametrize("path", COMMITTED, ids=[os.path.relpath(p, ROOT) for p in COMMITTED])
+def test_committed_policy_loads_and_acts(path):
+    from shc.envs import nav
+
+    size = sum(os.path.getsize(f) for f in glob.glob(os.path.join(path, "*")))
+    assert size < MAX_BYTES, f"{path}: {size} bytes"
+    policy_fn, params, carry = load_policy(path)  # checks format, CRC and shapes
+    with open(os.path.join(path, ckpt_lib.POLICY_META)) as f:
+        meta = json.load(f)
+    env = nav.NavEnv(evaluate.load_env_config(path))
+    spec = {k: (list(s), np.dtype(d).name) for k, (s, d) in env.observation_spec.items()}
+    saved = {k: (list(s), np.dtype(d).name) for k, (s, d) in meta["spec"]["observation_spec"].items()}
+    assert spec == saved, "the env config saved with the policy no longer builds its observations"
+    assert meta["spec"]["action_size"] == env.action_size
+    rng = np.random.default_rng(0)
+    obs = {k: (rng.normal(size=s).astype(d) if np.dtype(d) != bool else np.ones(s, bool))
+           for k, (s, d) in env.observation_spec.items()}
+    step = jax.jit(policy_fn)
+    a1, carry = step(params, carry, obs)
+    a2, _ = step(params, carry, obs)
+    assert a1.shape == (env.action_size,)
+    assert np.all(np.isfinite(a1)) and np.all(np.isfinite(a2))
+    if carry:  # the GRU state carries information from one step to the next
+        assert not np.allclose(a1, a2)
