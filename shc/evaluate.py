@@ -624,7 +624,7 @@ def markdown_tables(out: dict) -> str:
     if joy:
         st = out["settings"]
         lines += [f"### Gait: flat-ground joystick episodes ({st['joystick_trials']} x "
-                  f"{st['joystick_time_s']:.0f} s, commands resampled by the env; tracking "
+                  f"{st['joystick_time_s']:g} s, commands resampled by the env; tracking "
                   f"errors leave out {st['joystick_settle_s']:.1f} s after each command "
                   "change)", "",
                   "| Policy | Falls | Time walked s | Lin. vel. error m/s | "
