@@ -33,6 +33,11 @@
   trial's numbers) and ``trajectories_<scenario>.png`` (top-down paths of all
   policies on the same layouts, obstacles drawn as footprints: the paper's Fig. 3).
 
+* Gait check (``--joystick N``, :func:`run_joystick`): N obstacle-free 20 s joystick
+  episodes per checkpoint policy (the env samples and resamples the commands), with
+  the fall rate and the velocity-tracking errors of :func:`shc.metrics.tracking_errors`
+  (issue 7's gait goal); ``--scenarios none`` runs it alone.
+
 * Devices: the trial axis is split over a 1D mesh of this process's devices
   (``--num-devices``, 0 = all; :mod:`shc.parallel`), the same way training splits
   its envs: the trial count is padded to a multiple of the device count (copies of
@@ -67,11 +72,11 @@ from shc.envs import obstacles as obs_lib
 from shc.envs import scenarios as scen
 
 DEFAULT_GOAL_SPEED = 0.8
+RESET_SALT = 0x5EED
 
 
 class ArgumentError(ValueError):
     """Bad arguments to :func:`evaluate` (the CLI prints them as ``error: ...``)."""
-RESET_SALT = 0x5EED
 
 
 # ------------------------------------------------------------------------- env config
@@ -503,6 +508,8 @@ def evaluate(policies: Sequence[Policy], scenarios: Sequence[str], *, trials: in
                              f"{', '.join(scen.SCENARIOS)}")
     if not policies:
         raise ArgumentError("no policy to evaluate: give --checkpoint and/or --policy scripted")
+    if joystick_trials < 0:
+        raise ArgumentError(f"joystick trials must be >= 0, got {joystick_trials}")
     if not scenarios and joystick_trials <= 0:
         raise ArgumentError("nothing to evaluate: no scenario and no joystick trials")
     if joystick_trials > 0 and not any(p.kind == "mjx" for p in policies):

@@ -385,6 +385,8 @@ def test_joystick_arguments_fail_clearly():
         evaluate.evaluate(evaluate.scripted_policies(), ["suspended"], joystick_trials=2)
     with pytest.raises(ValueError, match="joystick trials need a checkpoint policy"):
         evaluate.evaluate(evaluate.scripted_policies("blind"), [], joystick_trials=1)
+    with pytest.raises(ValueError, match="joystick trials must be >= 0"):
+        evaluate.evaluate([_zero_policy()], [], joystick_trials=-1)
     assert evaluate.parse_scenarios(" none ") == []
     with pytest.raises(ValueError, match="unknown scenario 'none'"):
         evaluate.parse_scenarios("none,suspended")
