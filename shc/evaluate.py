@@ -255,7 +255,8 @@ JOYSTICK_METRICS = ("fall", "diverged", "episode_time", "lin_vel_error", "yaw_ra
 JOYSTICK_SETTLE_S = 1.0  # seconds after a command change left out of the tracking errors
 
 
-def run_joystick(policy: Policy, trials: int, seed: int, *, log=print, mesh=None) -> dict:
+def run_joystick(policy: Policy, trials: int, seed: int, *, seconds: float | None = None,
+                 log=print, mesh=None) -> dict:
     """The gait check of one MJX policy: ``trials`` flat-ground joystick episodes of
     ``scenarios.JOYSTICK_TIME_S`` at nominal env params (commands from the env's
     ``cmd_*`` ranges, resampled every ``cmd_resample`` steps). Returns per-trial
@@ -263,7 +264,8 @@ def run_joystick(policy: Policy, trials: int, seed: int, *, log=print, mesh=None
     from shc.envs import nav
 
     dt = float(policy.env_cfg.ctrl_dt)
-    num_steps = int(round(scen.JOYSTICK_TIME_S / dt))
+    seconds = scen.JOYSTICK_TIME_S if seconds is None else float(seconds)
+    num_steps = max(1, int(round(seconds / dt)))
     env = nav.NavEnv(eval_env_config(policy.env_cfg, num_steps))
     keys = scen.joystick_keys(seed, trials)
     layouts = jax.vmap(lambda k: scen.joystick_layout(k, env.slot_kinds))(keys)
@@ -497,11 +499,12 @@ def evaluate(policies: Sequence[Policy], scenarios: Sequence[str], *, trials: in
              ablation_runs: int = 10, seed: int = 0, max_steps: int | None = None,
              goal_speed: float = DEFAULT_GOAL_SPEED, env_cfg=None, out_dir: str | None = None,
              plot_trials: int = 4, log=print, num_devices: int = 0,
-             joystick_trials: int = 0) -> dict:
+             joystick_trials: int = 0, joystick_seconds: float | None = None) -> dict:
     """Runs every policy on the same layouts; returns (and writes) the results dict.
     The trials are split over ``num_devices`` devices of this process (0 = all).
     ``joystick_trials`` > 0 adds the gait check of every MJX policy
-    (:func:`run_joystick`; results under ``results[policy]["joystick"]``)."""
+    (:func:`run_joystick`, episodes of ``joystick_seconds``, default
+    ``scenarios.JOYSTICK_TIME_S``; results under ``results[policy]["joystick"]``)."""
     for s in scenarios:
         if s not in scen.SCENARIOS:
             raise ArgumentError(f"unknown scenario {s!r}; known scenarios: "
@@ -510,6 +513,9 @@ def evaluate(policies: Sequence[Policy], scenarios: Sequence[str], *, trials: in
         raise ArgumentError("no policy to evaluate: give --checkpoint and/or --policy scripted")
     if joystick_trials < 0:
         raise ArgumentError(f"joystick trials must be >= 0, got {joystick_trials}")
+    joystick_seconds = scen.JOYSTICK_TIME_S if joystick_seconds is None else joystick_seconds
+    if not joystick_seconds > 0:
+        raise ArgumentError(f"joystick episodes must last > 0 s, got {joystick_seconds}")
     if not scenarios and joystick_trials <= 0:
         raise ArgumentError("nothing to evaluate: no scenario and no joystick trials")
     if joystick_trials > 0 and not any(p.kind == "mjx" for p in policies):
@@ -531,7 +537,8 @@ def evaluate(policies: Sequence[Policy], scenarios: Sequence[str], *, trials: in
     for p in policies:
         results[p.name] = {}
         if p.kind == "mjx" and joystick_trials > 0:
-            m = run_joystick(p, joystick_trials, seed, log=log, mesh=mesh)
+            m = run_joystick(p, joystick_trials, seed, seconds=joystick_seconds, log=log,
+                             mesh=mesh)
             results[p.name]["joystick"] = {
                 "summary": summarize_joystick(m),
                 "trials": [{k: (int(m[k][i]) if k == "tracked_steps" else _num(m[k][i]))
@@ -556,7 +563,7 @@ def evaluate(policies: Sequence[Policy], scenarios: Sequence[str], *, trials: in
                      "max_steps": batch.limit_steps if batch else {},
                      "scenarios": list(scenarios),
                      "joystick_trials": int(joystick_trials),
-                     "joystick_time_s": scen.JOYSTICK_TIME_S,
+                     "joystick_time_s": float(joystick_seconds),
                      "joystick_settle_s": JOYSTICK_SETTLE_S,
                      "unsafe_distance": metrics_lib.UNSAFE_DISTANCE,
                      "comfort_distance": metrics_lib.COMFORT_DISTANCE},
@@ -775,6 +782,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--joystick", type=int, default=0, metavar="N",
                     help="also run N flat-ground joystick episodes per checkpoint policy "
                          f"({scen.JOYSTICK_TIME_S:.0f} s each: falls, velocity tracking)")
+    ap.add_argument("--joystick-seconds", type=float, default=None, metavar="S",
+                    help=f"length of a joystick episode (default {scen.JOYSTICK_TIME_S:g} s)")
     ap.add_argument("--trials", type=int, default=30)
     ap.add_argument("--ablation-runs", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
@@ -805,7 +814,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
                        ablation_runs=args.ablation_runs, seed=args.seed,
                        max_steps=args.max_steps, goal_speed=args.goal_speed, out_dir=args.out,
                        plot_trials=args.plot_trials, num_devices=args.num_devices,
-                       joystick_trials=args.joystick)
+                       joystick_trials=args.joystick,
+                       joystick_seconds=args.joystick_seconds)
     except ArgumentError as e:
         raise SystemExit(f"error: {e}") from None
     print(out["markdown"])

@@ -49,3 +49,20 @@ def test_committed_policy_loads_and_acts(path):
     assert np.all(np.isfinite(a1)) and np.all(np.isfinite(a2))
     if carry:  # the GRU state carries information from one step to the next
         assert not np.allclose(a1, a2)
+
+
+@pytest.mark.parametrize("path", COMMITTED[:1], ids=[os.path.relpath(p, ROOT) for p in COMMITTED[:1]])
+def test_committed_policy_runs_the_evaluation_cli(path, tmp_path):
+    """The CI's short evaluation of a committed policy: ``python -m shc.evaluate
+    --checkpoint DIR`` on this fresh install, the CPU, the MJX env with LiDAR (a 0.5 s
+    gait check; its numbers are not asserted: the policy may not walk yet)."""
+    out = evaluate.main(["--checkpoint", f"committed={path}", "--scenarios", "none",
+                         "--joystick", "1", "--joystick-seconds", "0.5", "--out",
+                         str(tmp_path)])
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert res["settings"]["joystick_time_s"] == 0.5
+    (trial,) = res["results"]["committed"]["joystick"]["trials"]
+    assert trial["diverged"] is False
+    assert 0.0 < trial["episode_time"] <= 0.5 + 1e-6
+    assert out["markdown"].startswith("### Gait")
+    assert "| committed |" in (tmp_path / "results.md").read_text()
