@@ -5,7 +5,9 @@
 # Knobs (env vars): ENVS, RAYS, TRAIN_RAYS, TRAIN_VARIANTS, ONLY, LB_ENVS, LB_RAYS, LB_CASTERS,
 # RUN_SECS / LB_SECS (time caps of the two parts), LIDAR_BENCH=0 (skip the casters),
 # SHC_COMMIT (the commit sent: the device copy's .git can be stale), SPLIT_VARIANTS
-# (rows of --only split), FLOOR_VARIANTS (env settings of extra floor rows), JAXCACHE=1 (start from .carry/jaxcache.tgz).
+# (rows of --only split), FLOOR_VARIANTS (env settings of extra floor rows), JAXCACHE=1 (start from .carry/jaxcache.tgz),
+# PROFILE=<regex of row labels, e.g. '^update'; '.' = all> (bench.run --profile: one jax.profiler
+# trace per matching row, back as $OUT/profile.tgz when it fits one returned file).
 set -u
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT/bench"
@@ -16,7 +18,13 @@ source bench/jaxcache.sh
 [ "${JAXCACHE:-0}" = 1 ] && jaxcache_restore
 timeout -k 20 "${RUN_SECS:-420}" python3 -m bench.run --out "$OUT/bench" --envs "${ENVS:-4096}" \
   --only "${ONLY:-floor,env,lidar,policy,train,brax}" --lidar-rays "${RAYS:-4000}" \
-  --train-rays "${TRAIN_RAYS:-0}" --train-variants "${TRAIN_VARIANTS:-}" --split-variants "${SPLIT_VARIANTS:-}" --floor-variants "${FLOOR_VARIANTS:-}" --steps 10 --repeats 3 2>&1 | grep -v -i warp | tee "$OUT/bench.log"
+  --train-rays "${TRAIN_RAYS:-0}" --train-variants "${TRAIN_VARIANTS:-}" --split-variants "${SPLIT_VARIANTS:-}" --floor-variants "${FLOOR_VARIANTS:-}" ${PROFILE:+--profile /tmp/profile --profile-rows "$PROFILE"} --steps 10 --repeats 3 2>&1 | grep -v -i warp | tee "$OUT/bench.log"
+if [ -n "${PROFILE:-}" ] && [ -d /tmp/profile ]; then  # one trace per row, sent back if small enough
+  tar czf /tmp/profile.tgz -C /tmp profile
+  size=$(stat -c %s /tmp/profile.tgz)
+  if [ "$size" -le 15728640 ]; then cp /tmp/profile.tgz "$OUT/"; else
+    echo "profile.tgz is $size bytes, over one returned file: not sent back"; du -sh /tmp/profile/*; fi
+fi
 [ "${LIDAR_BENCH:-1}" = 1 ] || { jaxcache_save; exit 0; }
 timeout -k 20 "${LB_SECS:-150}" python3 -m bench.lidar_bench --envs "${LB_ENVS:-4096}" \
   --rays "${LB_RAYS:-4000}" --casters "${LB_CASTERS:-ours_static,ours_sensor_static,mjx,mujoco_lidar}" \

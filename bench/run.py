@@ -19,6 +19,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import sys
 import time
 
@@ -38,9 +39,25 @@ def _mem_gib(compiled):
         return None
 
 
-def _time(fn, args, repeats):
+PROFILE_DIR = None  # --profile DIR: every timed row also traces one call under DIR/<row>
+PROFILE_ROWS = ""   # --profile-rows REGEX: only the rows whose label matches
+
+
+def _profile(label, fn, args):
+    """One more call of ``fn(*args)`` under ``jax.profiler.trace`` (a TensorBoard /
+    Perfetto trace in ``PROFILE_DIR/<label>``), after the timed calls, so the trace
+    never touches the numbers. No-op without ``--profile``."""
+    if not PROFILE_DIR or (PROFILE_ROWS and not re.search(PROFILE_ROWS, label)):
+        return
+    slug = re.sub(r"[^A-Za-z0-9]+", "_", label).strip("_")[:80]
+    with jax.profiler.trace(os.path.join(PROFILE_DIR, slug), create_perfetto_trace=True):
+        jax.block_until_ready(fn(*args))
+
+
+def _time(fn, args, repeats, label=""):
     """Compile ``fn`` (a ``jax.jit``) for ``args``, run it once, then time ``repeats``
-    calls. Returns (compile + first call s, median call s, XLA memory GiB or None)."""
+    calls (then, with ``--profile``, trace one more under ``label``). Returns (compile +
+    first call s, median call s, XLA memory GiB or None)."""
     t0 = time.perf_counter()
     compiled = fn.lower(*args).compile()
     out = compiled(*args)
@@ -53,6 +70,7 @@ def _time(fn, args, repeats):
         out = fn(*args)
         jax.block_until_ready(out)
         times.append(time.perf_counter() - t0)
+    _profile(label or getattr(fn, "__name__", "call"), fn, args)
     return compile_s, float(np.median(times)), _mem_gib(compiled)
 
 
@@ -104,8 +122,8 @@ def bench_floor(env, n, steps, repeats, name="", overrides=None):
         return jax.lax.scan(lambda d, _: (jax.vmap(lambda x: ctrl_step(x, None)[0])(d), None),
                             d, None, length=steps)[0]
 
-    c, t, mem = _time(run, (states.data,), repeats)
     label = "physics floor (mjx.step x substeps)" + (f" [{name}]" if name else "")
+    c, t, mem = _time(run, (states.data,), repeats, f"{label} {n}")
     return _row(label, n, steps, c, t, mem,
                 extra=dict(overrides=dict(overrides or {}), substeps=int(env.n_substeps)))
 
@@ -123,7 +141,7 @@ def bench_env(env, n, steps, repeats, name):
             return vstep(p, s, a), None
         return jax.lax.scan(body, s, jax.random.split(key, steps))[0]
 
-    c, t, mem = _time(run, (states, jax.random.PRNGKey(1)), repeats)
+    c, t, mem = _time(run, (states, jax.random.PRNGKey(1)), repeats, f"{name} {n}")
     return _row(name, n, steps, c, t, mem)
 
 
@@ -218,6 +236,7 @@ def bench_train(n, rays, repeats, variant="p3o_cbf", name="", overrides=None):
         times.append(time.perf_counter() - t0)
     steps = int(cfg.train.unroll_length)
     label = f"train step {variant}, LiDAR {rays or 0} rays" + (f" [{name}]" if name else "")
+    _profile(f"{label} {n}", lambda s: train_step(s)[0], (state,))
     return _row(label, n, steps, compile_s, float(np.median(times)),
                 extra=dict(init_s=round(init_s, 1), overrides=dict(overrides or {})))
 
@@ -270,7 +289,8 @@ def bench_split(n, rays, repeats, variants=(), variant="p3o_cbf", add=None):
             traj, ro, keys = base["batch"]
         else:
             state = lr.init(jax.random.PRNGKey(0))
-            c, t, mem = _time(ts.collect, (state, ts.env_params), repeats)
+            c, t, mem = _time(ts.collect, (state, ts.env_params), repeats,
+                              f"collect {tag} {n}")
             rows.append(_row(f"collect (rollout) {tag}", n, T, c, t, mem,
                              extra=dict(overrides=dict(ov), phase="collect")))
             if add:
@@ -279,7 +299,7 @@ def bench_split(n, rays, repeats, variants=(), variant="p3o_cbf", add=None):
             jax.block_until_ready(traj)
             if not base:
                 base.update(state=state, batch=(traj, ro, keys))
-        c, t, mem = _time(ts.update, (state, traj, ro, keys), repeats)
+        c, t, mem = _time(ts.update, (state, traj, ro, keys), repeats, f"update {tag} {n}")
         rows.append(_row(f"update {tag}", n, T, c, t, mem,
                          extra=dict(overrides=dict(ov), phase="update",
                                     reused_default_batch=reuse)))
@@ -316,8 +336,9 @@ def bench_policy(n, rays, steps, repeats, variant="p3o_cbf"):
             return c, out["mean"][0, 0]
         return jax.lax.scan(body, carry, None, length=steps)
 
-    c, t, mem = _time(run, (params, obs, carry), repeats)
-    return _row(f"policy forward, LiDAR {rays or 0} rays", n, steps, c, t, mem)
+    label = f"policy forward, LiDAR {rays or 0} rays"
+    c, t, mem = _time(run, (params, obs, carry), repeats, f"{label} {n}")
+    return _row(label, n, steps, c, t, mem)
 
 
 def _shim_device_put_replicated():
@@ -414,6 +435,12 @@ def main(argv=None):
     ap.add_argument("--floor-variants", default="",
                     help="extra physics-floor rows with env settings, e.g. "
                          "'dt5:sim_dt=0.005;iter2:iterations=2,ls_iterations=4'")
+    ap.add_argument("--profile", default="", metavar="DIR",
+                    help="also trace one call of every timed row (after its timing) with "
+                         "jax.profiler into DIR/<row> (TensorBoard / Perfetto)")
+    ap.add_argument("--profile-rows", default="", metavar="REGEX",
+                    help="with --profile: trace only the rows whose label matches (a trace "
+                         "of one 4-env floor call on the CPU is ~9 MB)")
     ap.add_argument("--tiny", action="store_true",
                     help="CPU smoke: 4 envs, 2 steps, 1 repeat, 64 rays (options left at their "
                          "defaults); split rows on the smoke config")
@@ -423,6 +450,9 @@ def main(argv=None):
         for k, v in tiny.items():
             if getattr(a, k) == ap.get_default(k):
                 setattr(a, k, v)
+    global PROFILE_DIR, PROFILE_ROWS
+    PROFILE_DIR = a.profile or None
+    PROFILE_ROWS = a.profile_rows
     envs = [int(x) for x in a.envs.split(",")]
     only = set(a.only.split(","))
     known = {"floor", "env", "lidar", "policy", "split", "train", "brax"}

@@ -12,7 +12,8 @@ from bench import run as bench_run
 
 def test_bench_tiny_rows(tmp_path):
     bench_run.main(["--tiny", "--only", "floor,policy", "--floor-variants", "dt5:sim_dt=0.005",
-                    "--out", str(tmp_path)])
+                    "--out", str(tmp_path), "--profile", str(tmp_path / "prof"),
+                    "--profile-rows", "floor|LiDAR 64"])
     data = json.loads((tmp_path / "bench.json").read_text())
     names = [r["name"] for r in data["rows"]]
     assert names == ["physics floor (mjx.step x substeps)",
@@ -25,6 +26,13 @@ def test_bench_tiny_rows(tmp_path):
         assert r["num_envs"] == 4 and math.isfinite(r["env_steps_per_s"])
         assert r["env_steps_per_s"] > 0 and r["compile_s"] >= 0
     assert data["meta"]["backend"] == "cpu"
+    # --profile: one trace per matching row (after its timing), a Perfetto trace in each
+    traced = sorted(p.name for p in (tmp_path / "prof").iterdir())
+    assert traced == sorted(["physics_floor_mjx_step_x_substeps_4",
+                             "physics_floor_mjx_step_x_substeps_dt5_4",
+                             "policy_forward_LiDAR_64_rays_4"])
+    for d in (tmp_path / "prof").iterdir():
+        assert list(d.rglob("*.trace.json.gz")), d
 
 
 def test_bench_rejects_unknown_item(tmp_path):
