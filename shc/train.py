@@ -93,7 +93,8 @@ def _progress_line(step, total, env_steps, sps, eta, m, cost_names) -> str:
         v = m.get(key)
         return float("nan") if v is None else float(v)
 
-    parts = [f"step {step}/{total}", f"env steps {env_steps:,}", (f"{sps:,.0f} steps/s" if math.isfinite(sps) else "? steps/s"),
+    rate = f"{sps:,.0f} steps/s" if math.isfinite(sps) else "? steps/s"  # no window yet
+    parts = [f"step {step}/{total}", f"env steps {env_steps:,}", rate,
              f"ETA {_fmt_time(eta)}", f"reward {g('rollout/reward'):.4f}",
              f"ep.return {g('episode/return'):.3f}"]
     costs = " ".join(f"{n} {g('rollout/cost/' + n):.4f}" for n in cost_names)

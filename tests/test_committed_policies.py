@@ -36,7 +36,8 @@ def test_committed_policy_loads_and_acts(path):
         meta = json.load(f)
     env = nav.NavEnv(evaluate.load_env_config(path))
     spec = {k: (list(s), np.dtype(d).name) for k, (s, d) in env.observation_spec.items()}
-    saved = {k: (list(s), np.dtype(d).name) for k, (s, d) in meta["spec"]["observation_spec"].items()}
+    saved = {k: (list(s), np.dtype(d).name)
+             for k, (s, d) in meta["spec"]["observation_spec"].items()}
     assert spec == saved, "the env config saved with the policy no longer builds its observations"
     assert meta["spec"]["action_size"] == env.action_size
     rng = np.random.default_rng(0)
@@ -51,7 +52,8 @@ def test_committed_policy_loads_and_acts(path):
         assert not np.allclose(a1, a2)
 
 
-@pytest.mark.parametrize("path", COMMITTED[:1], ids=[os.path.relpath(p, ROOT) for p in COMMITTED[:1]])
+@pytest.mark.parametrize("path", COMMITTED[:1],
+                         ids=[os.path.relpath(p, ROOT) for p in COMMITTED[:1]])
 def test_committed_policy_runs_the_evaluation_cli(path, tmp_path):
     """The CI's short evaluation of a committed policy: ``python -m shc.evaluate
     --checkpoint DIR`` on this fresh install, the CPU, the MJX env with LiDAR (a 0.5 s
