@@ -466,7 +466,9 @@ def main(argv=None):
         import mujoco
         meta["mujoco"] = mujoco.__version__
         # The device's copy of the tree can carry a stale .git: the caller may name the
-        # commit it sent (SHC_COMMIT=$(git rev-parse --short HEAD) in the command line).
+        # commit it sent (SHC_COMMIT=<sha> written out on the workstation; a $(git rev-parse)
+        # in the command would run against the stale .git). Without SHC_COMMIT, commit_id
+        # flags such a tree as <sha>+dirty.
         from shc.train import commit_id
         meta["commit"] = commit_id()
     except Exception:  # noqa: BLE001

@@ -111,17 +111,23 @@ CHUNK_METRICS = ("rollout/reward", "episode/return", "episode/length", "episode_
                  "curriculum/success_rate", "train/action_std", "train/learning_rate")
 
 
-def commit_id() -> str:
+def commit_id(cwd: str | None = None) -> str:
     """The commit being run: ``SHC_COMMIT`` (set by the device scripts: a copied tree's
-    .git can be stale), else ``git rev-parse``, else ""."""
+    .git can be stale), else ``git rev-parse`` of the repository holding ``cwd`` (default:
+    this package) with ``+dirty`` appended when tracked files differ from that commit
+    (uncommitted edits, or a stale .git under a newer tree), else ""."""
     if os.environ.get("SHC_COMMIT"):
         return os.environ["SHC_COMMIT"]
     import subprocess
 
+    cwd = cwd or os.path.dirname(os.path.abspath(__file__))
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, cwd=os.path.dirname(os.path.abspath(__file__)),
-                              timeout=10).stdout.strip()
+        sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, cwd=cwd, timeout=10).stdout.strip()
+        if sha and subprocess.run(["git", "diff", "--quiet", "HEAD"], capture_output=True,
+                                  cwd=cwd, timeout=30).returncode == 1:
+            sha += "+dirty"
+        return sha
     except Exception:  # noqa: BLE001
         return ""
 

@@ -459,3 +459,28 @@ def test_cli_runs_checkpoints_and_resumes(tmp_path):
         assert "rollout/cost/hazard" in c and "curriculum/level_mean" in c
     policy, params, carry = load_policy(wd)
     assert callable(policy) and "gru" in carry
+
+
+def test_commit_id_flags_a_tree_that_differs_from_its_commit(tmp_path, monkeypatch):
+    """A copied tree under a stale .git (the device's case) is reported as ``<sha>+dirty``;
+    ``SHC_COMMIT`` overrides."""
+    from shc.train import commit_id
+
+    def git(*args):
+        return subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", *args],
+                              cwd=tmp_path, check=True, capture_output=True, text=True).stdout
+
+    monkeypatch.delenv("SHC_COMMIT", raising=False)
+    git("init", "-q")
+    (tmp_path / "a.py").write_text("x = 1\n")
+    git("add", "a.py")
+    git("commit", "-q", "-m", "one")
+    sha = git("rev-parse", "--short", "HEAD").strip()
+    assert commit_id(str(tmp_path)) == sha
+    (tmp_path / "a.py").write_text("x = 2\n")  # the tree moved on, .git did not
+    assert commit_id(str(tmp_path)) == sha + "+dirty"
+    (tmp_path / "untracked.py").write_text("")  # untracked files do not count
+    (tmp_path / "a.py").write_text("x = 1\n")
+    assert commit_id(str(tmp_path)) == sha
+    monkeypatch.setenv("SHC_COMMIT", "abc1234")
+    assert commit_id(str(tmp_path)) == "abc1234"
