@@ -381,10 +381,17 @@ def test_chunked_point_encoder_equals_one_chunk_with_padding():
         jnp.zeros((6,), bool)))  # a frame without valid points pools to zeros
 
 
+def _frames(seed, lead, n, p_valid, empty):
+    """(init key, points f32 [*lead, n, 3], mask bool [*lead, n]) with frame ``empty``
+    holding no valid point."""
+    kp, kx, km = jax.random.split(jax.random.PRNGKey(seed), 3)
+    pts = 2.0 * jax.random.normal(kx, (*lead, n, 3))
+    mask = jax.random.bernoulli(km, p_valid, (*lead, n)).at[empty].set(False)
+    return kp, pts, mask
+
+
 def test_bfloat16_encoder_same_tree_close_outputs_and_bad_dtype():
-    kp, kx, km = jax.random.split(jax.random.PRNGKey(8), 3)
-    pts = 2.0 * jax.random.normal(kx, (3, 4, 50, 3))
-    mask = jax.random.bernoulli(km, 0.8, (3, 4, 50)).at[1, 2].set(False)
+    kp, pts, mask = _frames(8, (3, 4), 50, 0.8, (1, 2))
     f32 = nets_lib.ChunkedPointEncoder((16, 32), 8, chunk=2)
     b16 = nets_lib.ChunkedPointEncoder((16, 32), 8, chunk=2, dtype="bfloat16")
     params = f32.init(kp, pts, mask)
@@ -404,9 +411,7 @@ def test_fused_encoder_impl_equals_xla_outputs_and_gradients():
     # The Pallas kernel (interpret mode on the CPU) inside the chunked encoder: same
     # parameter tree, outputs and parameter gradients as the XLA path; "pallas" off a
     # GPU is the XLA path itself.
-    kp, kx, km = jax.random.split(jax.random.PRNGKey(9), 3)
-    pts = 2.0 * jax.random.normal(kx, (2, 3, 37, 3))
-    mask = jax.random.bernoulli(km, 0.7, (2, 3, 37)).at[1, 1].set(False)
+    kp, pts, mask = _frames(9, (2, 3), 37, 0.7, (1, 1))
     xla = nets_lib.ChunkedPointEncoder((16, 32), 8, chunk=2)
     fused = nets_lib.ChunkedPointEncoder((16, 32), 8, chunk=2, impl="pallas_interpret")
     params = xla.init(kp, pts, mask)
