@@ -464,12 +464,11 @@ def warm_start(state, source: str, spec: Mapping, step: int | None = None):
 
 def export_policy(directory: str, params, normalizer, cfg, spec: Mapping) -> str:
     """Write an inference-only export (actor params + normalizer + config/spec JSON)."""
-    from shc.agents.networks import ACTOR_PARAMS
+    from shc.agents.networks import actor_params
 
     os.makedirs(directory, exist_ok=True)
-    actor = {k: v for k, v in params.items() if k in ACTOR_PARAMS}
     blob = flax.serialization.to_bytes(
-        parallel.to_host({"params": actor, "normalizer": normalizer}))
+        parallel.to_host({"params": actor_params(params), "normalizer": normalizer}))
     meta = {"format_version": EXPORT_FORMAT_VERSION, "config": config_to_dict(cfg),
             "spec": json.loads(json.dumps(spec)), "normalizer_keys": sorted(normalizer or {}),
             "crc32": zlib.crc32(blob) & 0xFFFFFFFF}
@@ -493,8 +492,8 @@ def _networks_from_meta(meta: Mapping):
         if not agent.get("normalize_obs", True):
             norm_keys = ()
         norm_keys = [k for k in norm_keys if k not in ("lidar", "lidar_mask")]
-    full = jax.eval_shape(networks.init, jax.random.PRNGKey(0))
-    template = {"params": {k: v for k, v in full.items() if k in nets_lib.ACTOR_PARAMS},
+    template = {"params": nets_lib.actor_params(jax.eval_shape(networks.init,
+                                                               jax.random.PRNGKey(0))),
                 "normalizer": norm_lib.init_normalizer(obs_spec, norm_keys)}
     return networks, template, float(agent.get("obs_clip", 5.0))
 

@@ -334,6 +334,11 @@ class ActorCritic(nn.Module):
 ACTOR_PARAMS = ("point_encoder", "gru", "actor", "log_std")
 
 
+def actor_params(params: Mapping[str, Any]) -> dict:
+    """The subtrees of ``params`` that the actor reads (:data:`ACTOR_PARAMS`)."""
+    return {k: v for k, v in params.items() if k in ACTOR_PARAMS}
+
+
 # ----------------------------------------------------------------------------------
 # Gaussian policy helpers
 
