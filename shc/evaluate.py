@@ -171,29 +171,43 @@ def _tree_where(c, new, old):
     return jax.tree.map(lambda a, b: jnp.where(c, a, b), new, old)
 
 
-def mjx_rollout(env, env_params, policy_fn, policy_params, init_carry, layout, key, limit,
-                num_steps: int) -> metrics_lib.Trajectory:
-    """One MJX trial from ``env.reset_to_layout``: ``lax.scan`` of policy + env step.
-    Steps at or after ``limit`` or after the episode ended are not alive; the env
-    state and the policy carry are frozen then."""
-    state = env.reset_to_layout(env_params, key, layout)
+def _frozen_rollout(env, env_params, policy_fn, policy_params, init_carry, state, limit,
+                    num_steps: int, record: Callable) -> dict:
+    """``lax.scan`` of policy + env step from ``state``. A step is alive until the
+    episode ends (``done``) or ``limit`` is reached; the env state and the policy carry
+    are frozen from then on. ``record(prev, new, alive)`` (``new``: the state after the
+    step, ``prev`` when not alive) gives each step's record; returns them stacked."""
 
     def body(c, t):
         st, carry, done = c
         alive = ~done & (t < limit)
         action, n_carry = policy_fn(policy_params, carry, st.obs)
         ns = env.step(env_params, st, action)
-        st = _tree_where(alive, ns, st)
+        new = _tree_where(alive, ns, st)
+        rec = record(st, new, alive)
         carry = _tree_where(alive, n_carry, carry)
-        done = done | (alive & (ns.done > 0))
-        m = ns.metrics
-        rec = dict(d_obs=st.metrics["d_obs"], xy=st.data.qpos[:2], vel=st.data.qvel[:3],
-                   alive=alive, reached=alive & (m["success"] > 0),
-                   collision=alive & (m["collision"] > 0), fall=alive & (m["fall"] > 0),
-                   diverged=alive & (m["nan_reset"] > 0))
-        return (st, carry, done), rec
+        return (new, carry, done | (alive & (ns.done > 0))), rec
 
     _, rec = jax.lax.scan(body, (state, init_carry, jnp.zeros((), bool)), jnp.arange(num_steps))
+    return rec
+
+
+def mjx_rollout(env, env_params, policy_fn, policy_params, init_carry, layout, key, limit,
+                num_steps: int) -> metrics_lib.Trajectory:
+    """One MJX trial from ``env.reset_to_layout``: ``lax.scan`` of policy + env step.
+    Steps at or after ``limit`` or after the episode ended are not alive; the env
+    state and the policy carry are frozen then."""
+
+    def record(prev, st, alive):
+        m = st.metrics
+        return dict(d_obs=m["d_obs"], xy=st.data.qpos[:2], vel=st.data.qvel[:3],
+                    alive=alive, reached=alive & (m["success"] > 0),
+                    collision=alive & (m["collision"] > 0), fall=alive & (m["fall"] > 0),
+                    diverged=alive & (m["nan_reset"] > 0))
+
+    rec = _frozen_rollout(env, env_params, policy_fn, policy_params, init_carry,
+                          env.reset_to_layout(env_params, key, layout), limit, num_steps,
+                          record)
     return metrics_lib.Trajectory(start_xy=layout.start[:2], **rec)
 
 
@@ -202,29 +216,20 @@ def joystick_rollout(env, env_params, policy_fn, policy_params, init_carry, layo
     """One flat-ground joystick trial (``scenarios.joystick_layout``): the env samples
     the commands. Records per step the command the policy acted on, the body-frame
     base velocity and yaw rate after the step, and the running / fall flags; the
-    episode ends at a fall or a physics divergence and stays ended."""
+    episode ends at a fall or a physics divergence (no obstacle, goal or time-out can
+    end it) and stays ended."""
     from shc.envs import nav
 
-    state = env.reset_to_layout(env_params, key, layout)
+    def record(prev, st, alive):
+        return dict(cmd=prev.info.command,
+                    lin_vel=nav.body_velocity(st.data.qpos, st.data.qvel)[:2],
+                    yaw_rate=st.data.qvel[5], alive=alive,
+                    fall=alive & (st.metrics["fall"] > 0),
+                    diverged=alive & (st.metrics["nan_reset"] > 0))
 
-    def body(c, _):
-        st, carry, done = c
-        alive = ~done
-        action, n_carry = policy_fn(policy_params, carry, st.obs)
-        ns = env.step(env_params, st, action)
-        rec = dict(cmd=st.info.command,
-                   lin_vel=nav.body_velocity(ns.data.qpos, ns.data.qvel)[:2],
-                   yaw_rate=ns.data.qvel[5], alive=alive,
-                   fall=alive & (ns.metrics["fall"] > 0),
-                   diverged=alive & (ns.metrics["nan_reset"] > 0))
-        ended = (ns.metrics["fall"] > 0) | (ns.metrics["nan_reset"] > 0)
-        st = _tree_where(alive, ns, st)
-        carry = _tree_where(alive, n_carry, carry)
-        return (st, carry, done | (alive & ended)), rec
-
-    _, rec = jax.lax.scan(body, (state, init_carry, jnp.zeros((), bool)), None,
-                          length=num_steps)
-    return rec
+    return _frozen_rollout(env, env_params, policy_fn, policy_params, init_carry,
+                           env.reset_to_layout(env_params, key, layout), num_steps,
+                           num_steps, record)
 
 
 def make_joystick_sweep(env, policy_fn: Callable, num_steps: int, settle_steps: int,
