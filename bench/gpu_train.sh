@@ -7,7 +7,8 @@
 # Usage on the device: source .device/prelude.sh && NAME=p3o_cbf SECS=480 bash bench/gpu_train.sh [overrides]
 # VARIANT (default NAME) picks configs/g1.py:VARIANT; INIT_FROM=<run> warm-starts a new run
 # from runs/<run> (unpacked from .carry/<run>.tgz.* on a fresh machine; used only when
-# runs/NAME has no checkpoint yet). EVAL_TRIALS=N runs the evaluation sweep afterwards
+# runs/NAME has no checkpoint yet), INIT_FROM=<folder with policy.msgpack> from a policy
+# export, e.g. the committed training/<run>/policy (written with its critics here). EVAL_TRIALS=N runs the evaluation sweep afterwards
 # (EVAL_SCENARIOS, default all; EVAL_JOYSTICK=N adds the gait check; EVAL_NAME labels it).
 set -u
 OUT=${OUT:-/tmp/out}
@@ -21,7 +22,9 @@ if [ ! -d "$RUN/checkpoints" ] && ls .carry/"$NAME".tgz.* >/dev/null 2>&1; then
   cat .carry/"$NAME".tgz.* | tar xz -C "$RUN" && echo "restored $RUN from .carry"
 fi
 INIT_ARGS=()
-if [ -n "${INIT_FROM:-}" ]; then  # warm start a new run from another run (staged training)
+if [ -n "${INIT_FROM:-}" ] && [ -e "$INIT_FROM/policy.msgpack" ]; then
+  INIT_ARGS=(--config.train.init_from="$INIT_FROM")  # a policy export (e.g. the committed one)
+elif [ -n "${INIT_FROM:-}" ]; then  # warm start a new run from another run (staged training)
   if [ ! -d "runs/$INIT_FROM/checkpoints" ]; then
     mkdir -p "runs/$INIT_FROM" && cat .carry/"$INIT_FROM".tgz.* | tar xz -C "runs/$INIT_FROM" \
       && echo "restored runs/$INIT_FROM from .carry"
@@ -31,6 +34,7 @@ fi
 timeout -s TERM -k 90 "$SECS" python3 -m shc.train --config "configs/g1.py:$VARIANT" \
   --workdir "$RUN" --config.train.checkpoint_every_minutes=2 \
   --config.train.checkpoint_env_state=False --config.train.keep_checkpoints=1 \
+  --config.train.export_critics=True \
   --config.train.num_train_steps=100000 --config.train.log_every=5 ${INIT_ARGS[@]+"${INIT_ARGS[@]}"} "$@" 2>&1 \
   | grep -v -i warp | tee -a "$OUT/train_$NAME.log"
 tar czf - -C "$RUN" . | split -b 15m - "$OUT/$NAME.tgz."

@@ -77,6 +77,9 @@ def _agent(cost_names, **kw) -> ml_collections.ConfigDict:
     a.desired_kl = 0.01
     a.lr_min = 1e-5
     a.lr_max = 1e-2
+    a.critic_warmup_steps = 0     # train steps whose updates leave the actor as it is and
+                                  # hold the lr (fresh critics after a warm start, e.g.
+                                  # from an actor-only export)
     a.entropy_coef = 0.005
     a.value_coef = 1.0
     a.cost_value_coef = 1.0
@@ -113,8 +116,11 @@ def _train(**kw) -> ml_collections.ConfigDict:
     t.keep_checkpoints = 3
     t.checkpoint_env_state = True  # False: small checkpoints, envs re-reset on resume
     t.export_policy = True        # write <workdir>/policy at the end
+    t.export_critics = False      # ... with the critics too (the repo's resumable copy
+                                  # of a training run, see training/README.md)
     t.init_from = ""              # a new run starts from this run's (or checkpoints folder's)
-                                  # latest parameters + normalizer (staged training)
+                                  # latest parameters + normalizer (staged training), or
+                                  # from a policy export's (its critics only if exported)
     t.num_devices = 0             # devices of the data-parallel mesh (0: all, of all hosts);
                                   # num_envs is global and must divide by num_devices *
                                   # agent.num_minibatches

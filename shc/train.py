@@ -297,7 +297,8 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
             log(f"checkpoint at step {step}")
     if bool(t.get("export_policy", True)) and main_proc:
         ckpt_lib.export_policy(os.path.join(workdir, "policy"), state.params, state.normalizer,
-                               cfg, learner.spec)
+                               cfg, learner.spec, critics=bool(t.get("export_critics", False)),
+                               step=step)
     writer.close()
     if main_proc and step > start_step:
         mem = peak_memory_gib()

@@ -122,6 +122,66 @@ def test_warm_start_copies_matching_parameters_only(setup, tmp_path):
         assert json.loads(f.readline())["init_from"].endswith("checkpoints@2")
 
 
+def test_warm_start_from_a_policy_export(setup, tmp_path):
+    # The committed copy of a training run is a policy export with its critics: a run
+    # warm-started from it gets every parameter and the normalizer; from an actor-only
+    # export, the critics stay fresh.
+    cfg, env, learner = setup
+    a = learner.init(jax.random.PRNGKey(21))
+    a, _ = learner.train_step(a)
+    host = jax.device_get(a)
+    full = ckpt_lib.export_policy(str(tmp_path / "full"), host.params, host.normalizer, cfg,
+                                  learner.spec, critics=True, step=1)
+    actor = ckpt_lib.export_policy(str(tmp_path / "actor"), host.params, host.normalizer, cfg,
+                                   learner.spec)
+    fresh = learner.init(jax.random.PRNGKey(22))
+    b, report = ckpt_lib.warm_start(fresh, full, learner.spec)
+    assert report == {"source": full, "step": 1, "copied": len(jax.tree.leaves(
+        (a.params, a.normalizer))), "fresh": []}
+    _leaves_equal(b.params, a.params)
+    _leaves_equal(b.normalizer, a.normalizer)
+    _leaves_equal(b.opt_state, fresh.opt_state)
+    c, report = ckpt_lib.warm_start(fresh, actor, learner.spec)
+    assert report["step"] == -1 and report["fresh"]
+    assert all("critic" in p for p in report["fresh"]), report["fresh"]
+    _leaves_equal(c.params["actor"], a.params["actor"])
+    _leaves_equal(c.params["reward_critic"], fresh.params["reward_critic"])
+    # the export is what load_policy reads as before
+    policy, params, carry = load_policy(full)
+    assert set(params["params"]) == set(ckpt_lib.load_policy(actor)[1]["params"])
+    (tmp_path / "full" / ckpt_lib.POLICY_FILE).write_bytes(b"damaged")
+    with pytest.raises(CheckpointError, match="corrupted"):
+        ckpt_lib.warm_start(fresh, full, learner.spec)
+
+
+def test_critic_warmup_leaves_the_actor_as_it_is(setup):
+    cfg, env, _ = setup
+    cfg = copy.deepcopy(cfg)
+    with cfg.unlocked():
+        cfg.agent.critic_warmup_steps = 2
+        cfg.agent.lr_schedule = "adaptive"
+    learner = learner_lib.make_learner(env, cfg)
+    state = learner.init(jax.random.PRNGKey(5))
+    hosts, ms = [jax.device_get(state)], []   # host copies: train_step donates its input
+    for _ in range(3):
+        state, m = learner.train_step(state)
+        hosts.append(jax.device_get(state))
+        ms.append(float(m["train/actor_on"]))
+    assert ms == [0.0, 0.0, 1.0]
+    lr0 = float(hosts[0].opt_state.hyperparams["learning_rate"])
+
+    def same(a, b, k):
+        return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a.params[k]),
+                                                        jax.tree.leaves(b.params[k])))
+
+    actor = ("point_encoder", "gru", "actor", "log_std")
+    for s in hosts[1:3]:
+        for k in hosts[0].params:  # the actor is frozen, the critics learn
+            assert same(s, hosts[0], k) == (k in actor), k
+        assert float(s.opt_state.hyperparams["learning_rate"]) == lr0
+    assert not same(hosts[3], hosts[2], "actor")  # after the warm-up the actor learns
+
+
 def test_exact_resume_bit_for_bit(setup, tmp_path):
     cfg, env, learner = setup
     key = jax.random.PRNGKey(7)

@@ -405,7 +405,9 @@ def warm_start(state, source: str, spec: Mapping, step: int | None = None):
 
     Args:
       state: the new run's initial TrainState (from ``learner.init``).
-      source: a run folder (with ``checkpoints/``) or a checkpoints folder.
+      source: a run folder (with ``checkpoints/``), a checkpoints folder, or a policy
+        export (:func:`export_policy`: the actor and normalizer, and the critics if it
+        was written with ``critics=True``; the rest stays fresh).
       spec: the new learner's ``spec``; its observation spec must equal the source's.
       step: the source checkpoint (default: its latest).
     Returns: (state, report) where report = {"source", "step", "copied": n,
@@ -414,18 +416,24 @@ def warm_start(state, source: str, spec: Mapping, step: int | None = None):
       every one of its leaves with the same path, shape and dtype]}.
     Raises CheckpointError if the observation specs differ, or if no parameter matches.
     """
-    src = os.path.join(source, "checkpoints")
-    src = src if os.path.isdir(src) else source
-    if not os.path.isdir(src):
-        raise CheckpointError(f"train.init_from={source!r}: no such folder")
-    ck = Checkpointer(src, include_env_state=False, read_only=True)
-    meta, values = ck.restore_arrays(step)
-    where = f"train.init_from checkpoint {ck.directory}/{meta.get('step')}"
+    if is_export(source):
+        meta, saved = _export_leaves(source, state)
+        directory = os.fspath(source)
+        where = f"train.init_from policy export {directory}"
+    else:
+        src = os.path.join(source, "checkpoints")
+        src = src if os.path.isdir(src) else source
+        if not os.path.isdir(src):
+            raise CheckpointError(f"train.init_from={source!r}: no such folder")
+        ck = Checkpointer(src, include_env_state=False, read_only=True)
+        meta, values = ck.restore_arrays(step)
+        directory = ck.directory
+        where = f"train.init_from checkpoint {directory}/{meta.get('step')}"
+        saved = {info["path"]: (info, v) for info, v in zip(meta["leaves"], values)}
     a = meta.get("spec", {}).get("observation_spec")
     b = json.loads(json.dumps(spec)).get("observation_spec")
     if a != b:
         raise CheckpointError(f"{where}: its observation spec {a} differs from this run's {b}")
-    saved = {info["path"]: (info, v) for info, v in zip(meta["leaves"], values)}
     flat, treedef = jax.tree_util.tree_flatten_with_path(state)
     keys = [jax.tree_util.keystr(p) for p, _ in flat]
 
@@ -453,25 +461,74 @@ def warm_start(state, source: str, spec: Mapping, step: int | None = None):
             fresh.append(key)
     if not copied:
         raise CheckpointError(f"{where}: no parameter of this run matches one of the source")
-    report = {"source": ck.directory, "step": int(meta.get("step", -1)), "copied": copied,
+    report = {"source": directory, "step": int(meta.get("step", -1)), "copied": copied,
               "fresh": fresh}
     return jax.tree_util.tree_unflatten(treedef, out), report
+
+
+def _export_leaves(path: str, state) -> tuple[dict, dict]:
+    """A policy export's arrays keyed like ``state``'s leaves (".params['actor']...").
+
+    Returns (meta, {leaf path: (leaf info, array)}) for the export's parameters (the
+    actor's, and the critics' where exported) and normalizer statistics; a subtree
+    whose structure differs from ``state``'s is left out (its leaves stay fresh).
+    """
+    meta, blob = _read_export(path)
+    try:
+        raw = flax.serialization.msgpack_restore(blob)
+    except Exception as e:  # noqa: BLE001
+        raise CheckpointError(f"policy export {path} is corrupted: {e}") from e
+
+    def restored(target, src):
+        try:
+            return flax.serialization.from_state_dict(target, src)
+        except Exception:  # noqa: BLE001 -- another structure: keep the target's leaves fresh
+            return None
+
+    out = {}
+
+    def add(prefix, tree):
+        for p, v in jax.tree_util.tree_flatten_with_path(tree)[0]:
+            key = prefix + jax.tree_util.keystr(p)
+            v = np.asarray(v)
+            out[key] = (_leaf_info(key, v), v)
+
+    for name, src in (raw.get("params") or {}).items():
+        if name in state.params:
+            tree = restored(state.params[name], src)
+            if tree is not None:
+                add(f".params['{name}']", tree)
+    if state.normalizer and raw.get("normalizer"):
+        tree = restored(state.normalizer, raw["normalizer"])
+        if tree is not None:
+            add(".normalizer", tree)
+    return meta, out
 
 
 # --------------------------------------------------------------------------------------
 # policy export / load
 
 
-def export_policy(directory: str, params, normalizer, cfg, spec: Mapping) -> str:
-    """Write an inference-only export (actor params + normalizer + config/spec JSON)."""
+def export_policy(directory: str, params, normalizer, cfg, spec: Mapping,
+                  critics: bool = False, step: int | None = None) -> str:
+    """Write an inference-only export (actor params + normalizer + config/spec JSON).
+
+    ``critics=True`` keeps every parameter (a G1 export grows from 3.9 to 6.6 MB): the
+    copy of a training run that :func:`warm_start` continues from when the run's full
+    checkpoint (with the optimizer state) is not at hand. ``step``: the train step it
+    was taken at, recorded in the JSON.
+    """
     from shc.agents.networks import actor_params
 
     os.makedirs(directory, exist_ok=True)
+    kept = dict(params) if critics else actor_params(params)
     blob = flax.serialization.to_bytes(
-        parallel.to_host({"params": actor_params(params), "normalizer": normalizer}))
+        parallel.to_host({"params": kept, "normalizer": normalizer}))
     meta = {"format_version": EXPORT_FORMAT_VERSION, "config": config_to_dict(cfg),
             "spec": json.loads(json.dumps(spec)), "normalizer_keys": sorted(normalizer or {}),
-            "crc32": zlib.crc32(blob) & 0xFFFFFFFF}
+            "includes_critics": bool(critics), "crc32": zlib.crc32(blob) & 0xFFFFFFFF}
+    if step is not None:
+        meta["step"] = int(step)
     _atomic_write(os.path.join(directory, POLICY_FILE), blob)
     _atomic_write(os.path.join(directory, POLICY_META), json.dumps(meta, indent=1).encode())
     return directory
@@ -510,6 +567,29 @@ def _find_checkpoint_dir(path: str) -> str | None:
     return None
 
 
+def is_export(path: str) -> bool:
+    """Whether ``path`` is a policy export folder (holds ``policy.msgpack``)."""
+    return os.path.exists(os.path.join(os.fspath(path), POLICY_FILE))
+
+
+def _read_export(path: str) -> tuple[dict, bytes]:
+    """(meta, msgpack blob) of a policy export, its version and checksum checked."""
+    try:
+        with open(os.path.join(path, POLICY_META)) as f:
+            meta = json.load(f)
+        with open(os.path.join(path, POLICY_FILE), "rb") as f:
+            blob = f.read()
+    except (OSError, ValueError) as e:
+        raise CheckpointError(f"policy export {path} is corrupted or unreadable: {e}") from e
+    if meta.get("format_version") not in EXPORT_READABLE:
+        raise CheckpointError(f"policy export {path} has format_version "
+                              f"{meta.get('format_version')}, expected one of "
+                              f"{EXPORT_READABLE}")
+    if (zlib.crc32(blob) & 0xFFFFFFFF) != meta.get("crc32"):
+        raise CheckpointError(f"policy export {path} is corrupted: checksum mismatch")
+    return meta, blob
+
+
 def load_policy(checkpoint_dir: str, step: int | None = None):
     """Load a deterministic policy from an export dir, a checkpoint dir or a workdir.
 
@@ -527,21 +607,8 @@ def load_policy(checkpoint_dir: str, step: int | None = None):
     from shc.agents.learner import make_policy_fn
 
     path = os.fspath(checkpoint_dir)
-    export = os.path.join(path, POLICY_FILE)
-    if os.path.exists(export):
-        try:
-            with open(os.path.join(path, POLICY_META)) as f:
-                meta = json.load(f)
-            with open(export, "rb") as f:
-                blob = f.read()
-        except (OSError, ValueError) as e:
-            raise CheckpointError(f"policy export {path} is corrupted or unreadable: {e}") from e
-        if meta.get("format_version") not in EXPORT_READABLE:
-            raise CheckpointError(f"policy export {path} has format_version "
-                                  f"{meta.get('format_version')}, expected one of "
-                                  f"{EXPORT_READABLE}")
-        if (zlib.crc32(blob) & 0xFFFFFFFF) != meta.get("crc32"):
-            raise CheckpointError(f"policy export {path} is corrupted: checksum mismatch")
+    if is_export(path):
+        meta, blob = _read_export(path)
         networks, template, obs_clip = _networks_from_meta(meta)
         try:
             state = flax.serialization.msgpack_restore(blob)

@@ -293,6 +293,11 @@ def make_learner(env, cfg, mesh=None) -> Learner:
     lr_schedule = str(_cfg_get(a, "lr_schedule", "constant"))
     desired_kl = float(_cfg_get(a, "desired_kl", 0.01))
     lr_min, lr_max = float(_cfg_get(a, "lr_min", 1e-5)), float(_cfg_get(a, "lr_max", 1e-2))
+    # Critic warm-up: for the first ``critic_warmup_steps`` train steps of a run the
+    # actor's parameters (networks.ACTOR_PARAMS: encoder, GRU, actor head, log_std) get
+    # zero gradients and the KL-adaptive learning rate is held, so fresh critics learn
+    # the values of a warm-started actor before it follows their advantages.
+    critic_warmup = int(_cfg_get(a, "critic_warmup_steps", 0))
     lag_lr = float(_cfg_get(a, "lagrange_lr", 0.05))
     lag_init = per_cost(_cfg_get(a, "lagrange_init", 0.0), 0.0, cost_names)
     lag_max = float(_cfg_get(a, "lagrange_max", 100.0))
@@ -451,11 +456,17 @@ def make_learner(env, cfg, mesh=None) -> Learner:
         params, opt_state = carry[0], carry[1]
         normalizer, stats, lagrange = carry[2], carry[3], carry[4]
         grads, aux = grad_fn(params, normalizer, mb, stats, lagrange)
+        if critic_warmup > 0:
+            on = stats["actor_on"]
+            grads = {k: (jax.tree.map(lambda g: g * on, g_k) if k in nets_lib.ACTOR_PARAMS
+                         else g_k) for k, g_k in grads.items()}
         if lr_schedule == "adaptive":
             lr = opt_state.hyperparams["learning_rate"]
             kl = aux["train/kl"]
-            lr = jnp.where(kl > 2.0 * desired_kl, jnp.maximum(lr / 1.5, lr_min),
-                           jnp.where(kl < 0.5 * desired_kl, jnp.minimum(lr * 1.5, lr_max), lr))
+            lr_new = jnp.where(kl > 2.0 * desired_kl, jnp.maximum(lr / 1.5, lr_min),
+                               jnp.where(kl < 0.5 * desired_kl, jnp.minimum(lr * 1.5, lr_max),
+                                         lr))
+            lr = jnp.where(stats["actor_on"] > 0, lr_new, lr) if critic_warmup > 0 else lr_new
             opt_state = opt_state._replace(
                 hyperparams={**opt_state.hyperparams, "learning_rate": lr.astype(jnp.float32)})
         updates, opt_state = optimizer.update(grads, opt_state, params)
@@ -521,6 +532,8 @@ def make_learner(env, cfg, mesh=None) -> Learner:
         if algo == "ppo_lag":
             lagrange = losses.lagrange_update(lagrange, violation, lag_lr, lag_max)
         stats = {"violation": violation, "mu_c": mu_c, "sigma_c": sigma_c}
+        if critic_warmup > 0:
+            stats["actor_on"] = (state.train_steps >= critic_warmup).astype(jnp.float32)
 
         data = {"obs": traj["obs"], "first": traj["first"], "action": traj["action"],
                 "logp": traj["logp"], "value": traj["value"], "cost_value": traj["cost_value"],
@@ -555,6 +568,8 @@ def make_learner(env, cfg, mesh=None) -> Learner:
                 continue
             metrics[k] = jnp.mean(v)
         metrics["train/learning_rate"] = opt_state.hyperparams["learning_rate"]
+        if critic_warmup > 0:
+            metrics["train/actor_on"] = stats["actor_on"]
         metrics["rollout/reward"] = jnp.mean(traj["reward"])
         metrics["rollout/value"] = jnp.mean(traj["value"])
         metrics["rollout/adv_std"] = sigma_r
