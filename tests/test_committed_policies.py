@@ -1,7 +1,9 @@
 """The policies committed to the repository (``training/<run>/policy``, the latest export of
 each training run, and ``policies/<name>``, the shipped ones) load with the current code:
 their observation spec is the one their own env config builds today, the actor runs and
-gives finite actions, and each stays within the few-MB rule for files in git."""
+gives finite actions, and each stays within the few-MB rule for files in git (a shipped
+policy is actor-only, under 5 MB; a training run's export may hold its critics too, the
+repository's resumable copy of the run: under 8 MB)."""
 
 import glob
 import json
@@ -18,7 +20,8 @@ from shc.agents import load_policy
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 COMMITTED = sorted(glob.glob(os.path.join(ROOT, "training", "*", "policy"))
                    + glob.glob(os.path.join(ROOT, "policies", "*")))
-MAX_BYTES = 5_000_000
+MAX_BYTES = 5_000_000             # actor + normalizer (a G1 policy: 3.9 MB)
+MAX_BYTES_WITH_CRITICS = 8_000_000  # every parameter + normalizer (a G1 run: 6.6 MB)
 
 
 def test_there_is_a_committed_policy():
@@ -29,11 +32,14 @@ def test_there_is_a_committed_policy():
 def test_committed_policy_loads_and_acts(path):
     from shc.envs import nav
 
-    size = sum(os.path.getsize(f) for f in glob.glob(os.path.join(path, "*")))
-    assert size < MAX_BYTES, f"{path}: {size} bytes"
     policy_fn, params, carry = load_policy(path)  # checks format, CRC and shapes
     with open(os.path.join(path, ckpt_lib.POLICY_META)) as f:
         meta = json.load(f)
+    critics = bool(meta.get("includes_critics", False))
+    assert not (critics and "policies" in os.path.relpath(path, ROOT).split(os.sep)[:1]), \
+        f"{path}: a shipped policy holds the actor only (export it without critics)"
+    size = sum(os.path.getsize(f) for f in glob.glob(os.path.join(path, "*")))
+    assert size < (MAX_BYTES_WITH_CRITICS if critics else MAX_BYTES), f"{path}: {size} bytes"
     env = nav.NavEnv(evaluate.load_env_config(path))
     spec = {k: (list(s), np.dtype(d).name) for k, (s, d) in env.observation_spec.items()}
     saved = {k: (list(s), np.dtype(d).name)
