@@ -13,6 +13,7 @@ mkdir -p .carry training/"$R"/policy
 rm -f .carry/"$R".tgz.* && cp "$F/$R".tgz.* .carry/ && chmod u+w .carry/"$R".tgz.*
 if [ -f "$F/jaxcache.tgz" ]; then rm -f .carry/jaxcache.tgz; cp "$F/jaxcache.tgz" .carry/; chmod u+w .carry/jaxcache.tgz; fi
 rm -rf runs/"$R" && mkdir -p runs/"$R" && cat .carry/"$R".tgz.* | tar xz -C runs/"$R"
+[ -f "$F/policy_$R.tgz" ] && tar xzf "$F/policy_$R.tgz" -C runs/"$R"   # sent apart
 cp runs/"$R"/policy/policy.* training/"$R"/policy/ && chmod u+w training/"$R"/policy/policy.*
 touch training/"$R"/log.jsonl
 python3 - "$F/chunks_$R.jsonl" "training/$R/log.jsonl" <<'PY'

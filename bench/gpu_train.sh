@@ -2,13 +2,15 @@
 # One device call of resumable training: resume runs/$NAME (from the warm machine's
 # copy, or from the carried parts in .carry/$NAME.tgz.*), train for $SECS seconds
 # (SIGTERM: the trainer finishes its step, checkpoints, exports the policy), then send
-# the run folder back as $OUT/$NAME.tgz.aa, .ab, ... (15 MiB parts), its chunk log
+# the run folder back as $OUT/$NAME.tgz.aa, .ab, ... (15 MiB parts; its policy export
+# apart, as $OUT/policy_$NAME.tgz), its chunk log
 # ($OUT/chunks_$NAME.jsonl: append it to training/$NAME/log.jsonl) and the JAX cache.
 # Usage on the device: source .device/prelude.sh && NAME=p3o_cbf SECS=480 bash bench/gpu_train.sh [overrides]
 # VARIANT (default NAME) picks configs/g1.py:VARIANT; INIT_FROM=<run> warm-starts a new run
 # from runs/<run> (unpacked from .carry/<run>.tgz.* on a fresh machine; used only when
 # runs/NAME has no checkpoint yet), INIT_FROM=<folder with policy.msgpack> from a policy
-# export, e.g. the committed training/<run>/policy (written with its critics here). EVAL_TRIALS=N runs the evaluation sweep afterwards
+# export, e.g. the committed training/<run>/policy (written with its critics here).
+# EVAL_TRIALS=N runs the evaluation sweep afterwards
 # (EVAL_SCENARIOS, default all; EVAL_JOYSTICK=N adds the gait check; EVAL_NAME labels it).
 set -u
 OUT=${OUT:-/tmp/out}
@@ -37,7 +39,10 @@ timeout -s TERM -k 90 "$SECS" python3 -m shc.train --config "configs/g1.py:$VARI
   --config.train.export_critics=True \
   --config.train.num_train_steps=100000 --config.train.log_every=5 ${INIT_ARGS[@]+"${INIT_ARGS[@]}"} "$@" 2>&1 \
   | grep -v -i warp | tee -a "$OUT/train_$NAME.log"
-tar czf - -C "$RUN" . | split -b 15m - "$OUT/$NAME.tgz."
+# the run folder without its export (committed in training/$NAME/policy, 6.6 MB) keeps
+# .device + .carry (run parts + JAX cache) under the 64 MiB carry; the export comes back apart
+tar czf - -C "$RUN" --exclude=./policy . | split -b 15m - "$OUT/$NAME.tgz."
+[ -d "$RUN/policy" ] && tar czf "$OUT/policy_$NAME.tgz" -C "$RUN" policy
 [ -f "$RUN/chunks.jsonl" ] && cp "$RUN/chunks.jsonl" "$OUT/chunks_$NAME.jsonl"
 jaxcache_save
 ls -la "$OUT"
