@@ -74,3 +74,26 @@ def test_bench_split_rows_reuse_the_default_batch(tmp_path):
     for r in rows:
         assert "error" not in r, r
         assert math.isfinite(r["env_steps_per_s"]) and r["env_steps_per_s"] > 0
+
+
+def test_reward_breakdown_of_the_committed_policy():
+    # Flat ground, no obstacle or person: the comfort terms that need one are 0, the
+    # tangential-avoidance term is its obstacle-free value 1, and every weighted term
+    # is scale * term of the env's own reward table.
+    import os
+
+    from bench import reward_breakdown
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    out = reward_breakdown.breakdown(os.path.join(root, "training", "locomotion", "policy"),
+                                     envs=2, steps=5)
+    assert len(out["alive_steps"]) == 2 and all(1 <= n <= 5 for n in out["alive_steps"])
+    terms = out["terms"]
+    assert {"tracking_lin_vel", "tangential_avoidance", "proxemic_comfort", "feet_air_time",
+            "termination"} <= set(terms)
+    assert terms["tangential_avoidance"][0] == 1.0
+    for k in ("proxemic_comfort", "approach_velocity", "approach_acceleration"):
+        assert terms[k][0] == 0.0, k
+    assert out["costs"]["distance"] == 0.0 and out["costs"]["cbf"] == 0.0
+    assert 0.0 < terms["tracking_lin_vel"][0] <= 1.0   # exp(-error^2 / sigma): in (0, 1]
+    assert math.isclose(terms["tracking_lin_vel"][1], 2.0 * terms["tracking_lin_vel"][0])

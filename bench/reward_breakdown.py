@@ -1,0 +1,79 @@
+"""Per-term rewards and costs of a policy in flat-ground joystick episodes.
+
+    python -m bench.reward_breakdown --checkpoint training/locomotion/policy [--envs 4] [--steps 200]
+
+Runs ``--envs`` joystick episodes (``scenarios.joystick_layout``, the env samples the
+commands) of ``--steps`` control steps with the deterministic policy, and prints, per
+term of the env's reward table, the mean over the steps the robots were up of the
+unscaled term and of ``scale * term`` (the per-step reward is ``ctrl_dt`` times their
+sum, clipped at 0 except the termination term). It shows which terms a policy earns and
+pays, e.g. whether it is penalized for short steps (``feet_air_time`` < 0). A CPU
+diagnostic: 4 envs x 200 steps compile and run in ~40 s on 2 cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import numpy as np
+
+
+def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1) -> dict:
+    """{"alive_steps": [envs], "falls": [envs], "terms": {name: (term, scale * term)},
+    "costs": {name: mean}} over the alive steps of ``envs`` joystick episodes."""
+    from shc import evaluate
+    from shc.agents import load_policy
+    from shc.envs import nav, scenarios
+
+    env = nav.NavEnv(evaluate.load_env_config(checkpoint))
+    params = env.default_params()
+    policy_fn, pp, carry0 = load_policy(checkpoint)
+
+    def one(key):
+        def record(prev, st, alive):
+            return dict(alive=alive, fall=alive & (st.metrics["fall"] > 0),
+                        **{k: v for k, v in st.metrics.items()
+                           if k.startswith(("reward/", "cost/"))})
+
+        state = env.reset_to_layout(params, key, scenarios.joystick_layout(key))
+        return evaluate._frozen_rollout(env, params, policy_fn, pp, carry0, state, steps,
+                                        steps, record)
+
+    rec = jax.device_get(jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(seed),
+                                                                 envs)))
+    alive = rec["alive"].astype(np.float64)
+    n = max(alive.sum(), 1.0)
+    mean = {k: float((np.asarray(v) * alive).sum() / n) for k, v in rec.items()
+            if k.startswith(("reward/", "cost/"))}
+    scales = dict(env._scales)
+    return {"alive_steps": alive.sum(1).astype(int).tolist(),
+            "falls": np.asarray(rec["fall"]).sum(1).astype(int).tolist(),
+            "terms": {k[7:]: (v, scales.get(k[7:], 0.0) * v) for k, v in mean.items()
+                      if k.startswith("reward/")},
+            "costs": {k[5:]: v for k, v in mean.items() if k.startswith("cost/")}}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--envs", type=int, default=4)
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args(argv)
+    t0 = time.time()
+    out = breakdown(args.checkpoint, args.envs, args.steps, args.seed)
+    print(f"{args.envs} joystick episodes x {args.steps} steps ({time.time() - t0:.0f} s): "
+          f"steps up {out['alive_steps']}, falls {out['falls']}")
+    print(f"{'term':28s} {'term':>12s} {'scale*term':>11s}")
+    for k, (v, sv) in sorted(out["terms"].items(), key=lambda kv: kv[1][1]):
+        print(f"{k:28s} {v:12.5g} {sv:+11.4f}")
+    print(f"{'sum':28s} {'':12s} {sum(sv for _, sv in out['terms'].values()):+11.4f}")
+    for k, v in out["costs"].items():
+        print(f"cost/{k:23s} {v:12.5g}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
