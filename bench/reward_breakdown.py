@@ -38,7 +38,7 @@ def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1) -
                            if k.startswith(("reward/", "cost/"))})
 
         state = env.reset_to_layout(params, key, scenarios.joystick_layout(key))
-        return evaluate._frozen_rollout(env, params, policy_fn, pp, carry0, state, steps,
+        return evaluate.frozen_rollout(env, params, policy_fn, pp, carry0, state, steps,
                                         steps, record)
 
     rec = jax.device_get(jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(seed),
@@ -47,7 +47,7 @@ def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1) -
     n = max(alive.sum(), 1.0)
     mean = {k: float((np.asarray(v) * alive).sum() / n) for k, v in rec.items()
             if k.startswith(("reward/", "cost/"))}
-    scales = dict(env._scales)
+    scales = env.reward_scales
     return {"alive_steps": alive.sum(1).astype(int).tolist(),
             "falls": np.asarray(rec["fall"]).sum(1).astype(int).tolist(),
             "terms": {k[7:]: (v, scales.get(k[7:], 0.0) * v) for k, v in mean.items()

@@ -171,7 +171,7 @@ def _tree_where(c, new, old):
     return jax.tree.map(lambda a, b: jnp.where(c, a, b), new, old)
 
 
-def _frozen_rollout(env, env_params, policy_fn, policy_params, init_carry, state, limit,
+def frozen_rollout(env, env_params, policy_fn, policy_params, init_carry, state, limit,
                     num_steps: int, record: Callable) -> dict:
     """``lax.scan`` of policy + env step from ``state``. A step is alive until the
     episode ends (``done``) or ``limit`` is reached; the env state and the policy carry
@@ -205,7 +205,7 @@ def mjx_rollout(env, env_params, policy_fn, policy_params, init_carry, layout, k
                     collision=alive & (m["collision"] > 0), fall=alive & (m["fall"] > 0),
                     diverged=alive & (m["nan_reset"] > 0))
 
-    rec = _frozen_rollout(env, env_params, policy_fn, policy_params, init_carry,
+    rec = frozen_rollout(env, env_params, policy_fn, policy_params, init_carry,
                           env.reset_to_layout(env_params, key, layout), limit, num_steps,
                           record)
     return metrics_lib.Trajectory(start_xy=layout.start[:2], **rec)
@@ -227,7 +227,7 @@ def joystick_rollout(env, env_params, policy_fn, policy_params, init_carry, layo
                     fall=alive & (st.metrics["fall"] > 0),
                     diverged=alive & (st.metrics["nan_reset"] > 0))
 
-    return _frozen_rollout(env, env_params, policy_fn, policy_params, init_carry,
+    return frozen_rollout(env, env_params, policy_fn, policy_params, init_carry,
                            env.reset_to_layout(env_params, key, layout), num_steps,
                            num_steps, record)
 

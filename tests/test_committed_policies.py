@@ -36,7 +36,8 @@ def test_committed_policy_loads_and_acts(path):
     with open(os.path.join(path, ckpt_lib.POLICY_META)) as f:
         meta = json.load(f)
     critics = bool(meta.get("includes_critics", False))
-    assert not (critics and "policies" in os.path.relpath(path, ROOT).split(os.sep)[:1]), \
+    shipped = os.path.relpath(path, ROOT).split(os.sep)[0] == "policies"
+    assert not (critics and shipped), \
         f"{path}: a shipped policy holds the actor only (export it without critics)"
     size = sum(os.path.getsize(f) for f in glob.glob(os.path.join(path, "*")))
     assert size < (MAX_BYTES_WITH_CRITICS if critics else MAX_BYTES), f"{path}: {size} bytes"

@@ -239,6 +239,12 @@ class NavEnv:
             spec.update(self._lidar.spec)
         self.observation_spec = spec
 
+    @property
+    def reward_scales(self) -> dict[str, float]:
+        """{term name: weight} of the enabled reward terms (``env.reward_scales`` less
+        the comfort / shaping terms switched off, weight 0 dropped)."""
+        return dict(self._scales)
+
     # ------------------------------------------------------------------ setup helpers
     def _reward_scales(self) -> dict[str, float]:
         scales = dict(self.cfg.reward_scales)
