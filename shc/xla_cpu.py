@@ -14,6 +14,8 @@ hangs under vmap) does not help here, nor does
 ``--xla_cpu_use_thunk_runtime=false``. ``--xla_cpu_enable_concurrency_optimized_scheduler=false``
 does: with it 16 and 32 envs ran 1,500 steps each, 64 envs 300 and 128 envs 300 steps
 without a hang (27, 44, 74 and 156 ms per step), where every run without it hung.
+Its cost where the default scheduler still runs (4 and 16 envs): the physics floor
+16-22 % and the env step 2-14 % slower (BENCHMARKS.md, 2026-12-15 CPU section).
 
 :func:`apply` adds that flag to ``XLA_FLAGS`` when JAX can only run on the CPU (no PJRT
 GPU/TPU plugin installed, or ``JAX_PLATFORMS=cpu``) and the user has not set the flag
