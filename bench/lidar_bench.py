@@ -32,7 +32,6 @@ import sys
 import time
 import traceback
 
-import shc  # noqa: F401  (first: its XLA flags for CPU runs, shc.xla_cpu)
 import jax
 import jax.numpy as jnp
 import numpy as np

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import time
 
-import shc  # noqa: F401  (first: its XLA flags for CPU runs, shc.xla_cpu)
 import jax
 import numpy as np
 

@@ -23,7 +23,7 @@ import re
 import sys
 import time
 
-import shc  # noqa: F401  (first: its XLA flags for CPU runs, shc.xla_cpu)
+import shc  # noqa: F401  (before main's jax.devices(): its CPU XLA flag, shc.xla_cpu)
 import jax
 import numpy as np
 

@@ -172,7 +172,7 @@ def _tree_where(c, new, old):
 
 
 def frozen_rollout(env, env_params, policy_fn, policy_params, init_carry, state, limit,
-                    num_steps: int, record: Callable) -> dict:
+                   num_steps: int, record: Callable) -> dict:
     """``lax.scan`` of policy + env step from ``state``. A step is alive until the
     episode ends (``done``) or ``limit`` is reached; the env state and the policy carry
     are frozen from then on. ``record(prev, new, alive)`` (``new``: the state after the
@@ -206,8 +206,8 @@ def mjx_rollout(env, env_params, policy_fn, policy_params, init_carry, layout, k
                     diverged=alive & (m["nan_reset"] > 0))
 
     rec = frozen_rollout(env, env_params, policy_fn, policy_params, init_carry,
-                          env.reset_to_layout(env_params, key, layout), limit, num_steps,
-                          record)
+                         env.reset_to_layout(env_params, key, layout), limit, num_steps,
+                         record)
     return metrics_lib.Trajectory(start_xy=layout.start[:2], **rec)
 
 
@@ -228,8 +228,8 @@ def joystick_rollout(env, env_params, policy_fn, policy_params, init_carry, layo
                     diverged=alive & (st.metrics["nan_reset"] > 0))
 
     return frozen_rollout(env, env_params, policy_fn, policy_params, init_carry,
-                           env.reset_to_layout(env_params, key, layout), num_steps,
-                           num_steps, record)
+                          env.reset_to_layout(env_params, key, layout), num_steps,
+                          num_steps, record)
 
 
 def make_joystick_sweep(env, policy_fn: Callable, num_steps: int, settle_steps: int,

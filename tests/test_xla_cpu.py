@@ -44,7 +44,7 @@ def test_without_jax_platforms_the_installed_plugins_decide(monkeypatch):
 
 def test_vmapped_g1_step_over_64_envs_does_not_hang():
     script = textwrap.dedent("""
-        import os, time
+        import os
         import jax, jax.numpy as jnp
         import shc  # sets the flag before the backend exists
         assert "--xla_cpu_enable_concurrency_optimized_scheduler=false" in os.environ["XLA_FLAGS"]
