@@ -9,7 +9,7 @@ Variants:
     (``env.reward_shaping``), no comfort rewards ("PPO-RewardShaping").
   * ``ppo_lag``: like ``p3o_cbf`` but PPO-Lagrangian.
   * ``locomotion``: ``p3o_cbf`` on obstacle-free layouts only (curriculum held at level
-    0): the shared first stage of a staged training; the methods' runs then start from
+    0), half of them joystick episodes: the shared first stage of a staged training; the methods' runs then start from
     it with ``--config.train.init_from=runs/locomotion`` (same network; a head whose
     shape differs, e.g. ``p3o``'s 3-cost critic, starts fresh).
   * ``smoke``: ``p3o_cbf`` with a tiny network, 4 envs and a short unroll; runs the
@@ -187,6 +187,10 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
             c.agent.algo = "ppo_lag"
         elif variant == "locomotion":
             c.env.curriculum.max_level = 0.0
+            # Half the episodes are joystick episodes (the other variants: a quarter): the
+            # gait check's falls came under backward + sideways commands, which the
+            # goal-directed episodes never give (training/README.md, chunk 3).
+            c.env.layout.joystick_prob = 0.5
         elif variant == "smoke":
             c.agent.network = _network(point_hidden=(16,), lidar_embed=16, gru_size=16,
                                        actor_hidden=(32,), critic_hidden=(32,),

@@ -102,12 +102,16 @@ def _progress_line(step, total, env_steps, sps, eta, m, cost_names) -> str:
         parts.append("cost " + costs)
     if "episode_end/success" in m:
         parts.append(f"success {g('episode_end/success'):.2f}")
+    if m.get("episode_end/joystick", 0) > 0:  # falls of the joystick episodes' ends
+        parts.append(f"joystick falls "
+                     f"{g('episode_end/joystick_fall') / g('episode_end/joystick'):.2f}")
     return " | ".join(parts)
 
 
 # Metrics of the chunk log (``<workdir>/chunks.jsonl``): the last logged value of each.
 CHUNK_METRICS = ("rollout/reward", "episode/return", "episode/length", "episode_end/success",
-                 "episode_end/collision", "episode_end/fall", "curriculum/level_mean",
+                 "episode_end/collision", "episode_end/fall", "episode_end/joystick",
+                 "episode_end/joystick_fall", "curriculum/level_mean",
                  "curriculum/success_rate", "train/action_std", "train/learning_rate")
 
 

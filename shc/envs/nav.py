@@ -415,7 +415,7 @@ class NavEnv:
     def _zero_metrics(self):
         names = ([f"reward/{n}" for n in self._scales] + [f"cost/{n}" for n in self.cost_names]
                  + ["d_obs", "fall", "collision", "success", "timeout", "nan_reset",
-                    "self_collision"])
+                    "self_collision", "joystick", "joystick_fall"])
         return {n: jnp.zeros(()) for n in names}
 
     def step(self, params: EnvParams, state: EnvState, action: jax.Array) -> EnvState:
@@ -478,7 +478,11 @@ class NavEnv:
                        success=(reached & ~terminated).astype(jnp.float32),
                        timeout=(timeout & ~terminated).astype(jnp.float32),
                        nan_reset=(~finite).astype(jnp.float32),
-                       self_collision=q.quantities.self_collision.astype(jnp.float32))
+                       self_collision=q.quantities.self_collision.astype(jnp.float32),
+                       # joystick episodes apart (their means over episode ends give the
+                       # joystick share of the ends and the share that are joystick falls)
+                       joystick=(~info.goal_directed).astype(jnp.float32),
+                       joystick_fall=(fall & ~info.goal_directed).astype(jnp.float32))
         obs = jax.tree.map(_finite_or_zero, obs)
         return EnvState(data=new_data, obs=obs, reward=reward, cost=cost,
                         done=done.astype(jnp.float32), truncated=truncated.astype(jnp.float32),
