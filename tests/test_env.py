@@ -360,6 +360,22 @@ def test_nan_in_one_env_is_reset_and_counted(g1_env, g1_fns):
     assert float(t.reward[0]) == 0.0 and np.all(np.asarray(t.cost[0]) == 0.0)
 
 
+def test_joystick_metrics_split_the_falls_by_episode_type(g1_env, g1_fns):
+    reset, step = g1_fns
+    p = nominal_params(g1_env)
+    s = reset(p, jax.random.split(jax.random.PRNGKey(7), 2))
+    # Both robots lying on their side (tilted 90 degrees: a fall); env 0 in a joystick
+    # episode, env 1 goal-directed.
+    qpos = s.data.qpos.at[:, 3:7].set(jnp.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0]))
+    s = s.replace(data=s.data.replace(qpos=qpos),
+                  info=s.info.replace(goal_directed=jnp.array([False, True])))
+    t = step(p, s, jnp.zeros((2, 29)))
+    np.testing.assert_array_equal(t.metrics["fall"], [1.0, 1.0])
+    np.testing.assert_array_equal(t.metrics["joystick"], [1.0, 0.0])
+    np.testing.assert_array_equal(t.metrics["joystick_fall"], [1.0, 0.0])
+    np.testing.assert_array_equal(t.done, [1.0, 1.0])
+
+
 def test_walking_into_an_obstacle_terminates(g1_env, g1_fns):
     reset, step = g1_fns
     p = nominal_params(g1_env)
