@@ -236,7 +236,8 @@ def make_joystick_sweep(env, policy_fn: Callable, num_steps: int, settle_steps: 
                         mesh=None) -> Callable:
     """``sweep(env_params, policy_params, init_carry, layouts, keys) -> metrics {name:
     [N]}`` (fall, diverged, episode_time, lin_vel_error, yaw_rate_error,
-    tracked_steps, command_speed), jitted, the trials split over ``mesh``."""
+    tracked_steps, command_speed, and end_cmd_x / _y / _yaw: the command of the last
+    running step, i.e. the one a fall came under), jitted, the trials split over ``mesh``."""
     dt = float(env.cfg.ctrl_dt)
 
     def one(env_params, policy_params, init_carry, layout, key):
@@ -246,7 +247,10 @@ def make_joystick_sweep(env, policy_fn: Callable, num_steps: int, settle_steps: 
                                         settle_steps)
         alive = r["alive"]
         speed = jnp.linalg.norm(r["cmd"][:, :2], axis=-1)
+        last = jnp.maximum(jnp.sum(alive) - 1, 0)  # the episode's last running step
+        end_cmd = r["cmd"][last]
         m.update(fall=jnp.any(r["fall"]), diverged=jnp.any(r["diverged"]),
+                 end_cmd_x=end_cmd[0], end_cmd_y=end_cmd[1], end_cmd_yaw=end_cmd[2],
                  episode_time=metrics_lib.episode_time(alive, dt),
                  command_speed=jnp.sum(jnp.where(alive, speed, 0.0))
                  / jnp.maximum(jnp.sum(alive), 1))
@@ -256,7 +260,7 @@ def make_joystick_sweep(env, policy_fn: Callable, num_steps: int, settle_steps: 
 
 
 JOYSTICK_METRICS = ("fall", "diverged", "episode_time", "lin_vel_error", "yaw_rate_error",
-                    "tracked_steps", "command_speed")
+                    "tracked_steps", "command_speed", "end_cmd_x", "end_cmd_y", "end_cmd_yaw")
 JOYSTICK_SETTLE_S = 1.0  # seconds after a command change left out of the tracking errors
 
 
@@ -654,6 +658,13 @@ def markdown_tables(out: dict) -> str:
                          f" | {_val(sm['lin_vel_error'])} | {_val(sm['yaw_rate_error'])} | "
                          f"{_val(sm['command_speed'])} |")
         lines.append("")
+        for p in joy:  # which commands the falls came under
+            falls = [t for t in res[p]["joystick"]["trials"] if t["fall"]]
+            if falls:
+                cmds = ", ".join(f"({t['end_cmd_x']:+.2f}, {t['end_cmd_y']:+.2f}, "
+                                 f"{t['end_cmd_yaw']:+.2f})" for t in falls)
+                lines += [f"{p}: commands (vx m/s, vy m/s, yaw rate rad/s) at the falls: "
+                          f"{cmds}", ""]
     if not scs:
         return "\n".join(lines) + "\n"
     lines += ["### Details (means over trials; time to goal over successful trials)", "",

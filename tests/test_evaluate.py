@@ -356,6 +356,8 @@ def test_joystick_gait_check_end_to_end(g1_env, monkeypatch, tmp_path):
     for t, yaw in zip(trials, yaws):
         ref = _zero_action_reference(g1_env, float(yaw), 15)[5:]
         cmd = np.array([0.5, 0.0, 0.3]) if t["command_speed"] > 0.25 else np.zeros(3)
+        np.testing.assert_allclose([t["end_cmd_x"], t["end_cmd_y"], t["end_cmd_yaw"]], cmd,
+                                   atol=1e-6)
         lin_ref = np.linalg.norm(cmd[:2] - ref[:, :2], axis=-1).mean()
         yaw_ref = np.abs(cmd[2] - ref[:, 2]).mean()
         assert t["lin_vel_error"] == pytest.approx(lin_ref, abs=2e-3)
@@ -376,6 +378,27 @@ def test_joystick_gait_check_end_to_end(g1_env, monkeypatch, tmp_path):
     assert res["results"]["zero"]["joystick"]["summary"] == sm
     assert (tmp_path / "results.md").read_text() == md
     assert not list(tmp_path.glob("*.png"))
+
+
+def test_gait_table_lists_the_commands_of_the_falls():
+    def trial(fall, cmd):
+        return dict(fall=fall, diverged=False, episode_time=3.0, lin_vel_error=0.3,
+                    yaw_rate_error=0.2, tracked_steps=100, command_speed=0.5,
+                    end_cmd_x=cmd[0], end_cmd_y=cmd[1], end_cmd_yaw=cmd[2])
+
+    trials = [trial(True, (-0.47, 0.36, -0.72)), trial(False, (0.5, 0.0, 0.1)),
+              trial(True, (-0.561, -0.44, 0.44))]
+    sm = evaluate.summarize_joystick({k: np.array([t[k] for t in trials])
+                                      for k in evaluate.JOYSTICK_METRICS})
+    out = {"settings": {"scenarios": [], "joystick_trials": 3, "joystick_time_s": 20.0,
+                        "joystick_settle_s": 1.0},
+           "results": {"pol": {"joystick": {"summary": sm, "trials": trials}},
+                       "steady": {"joystick": {"summary": sm, "trials": trials[1:2]}}}}
+    md = evaluate.markdown_tables(out)
+    assert "| pol | 67% |" in md
+    assert ("pol: commands (vx m/s, vy m/s, yaw rate rad/s) at the falls: "
+            "(-0.47, +0.36, -0.72), (-0.56, -0.44, +0.44)") in md
+    assert "steady: commands" not in md  # no fall, no line
 
 
 def test_joystick_arguments_fail_clearly():
