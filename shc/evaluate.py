@@ -245,15 +245,14 @@ def make_joystick_sweep(env, policy_fn: Callable, num_steps: int, settle_steps: 
                              key, num_steps)
         m = metrics_lib.tracking_errors(r["cmd"], r["lin_vel"], r["yaw_rate"], r["alive"],
                                         settle_steps)
-        alive = r["alive"]
+        alive = r["alive"]  # a prefix of the steps: frozen once the episode ended
+        n = jnp.sum(alive)
         speed = jnp.linalg.norm(r["cmd"][:, :2], axis=-1)
-        last = jnp.maximum(jnp.sum(alive) - 1, 0)  # the episode's last running step
-        end_cmd = r["cmd"][last]
+        end_cmd = r["cmd"][jnp.maximum(n - 1, 0)]  # the episode's last running step
         m.update(fall=jnp.any(r["fall"]), diverged=jnp.any(r["diverged"]),
                  end_cmd_x=end_cmd[0], end_cmd_y=end_cmd[1], end_cmd_yaw=end_cmd[2],
                  episode_time=metrics_lib.episode_time(alive, dt),
-                 command_speed=jnp.sum(jnp.where(alive, speed, 0.0))
-                 / jnp.maximum(jnp.sum(alive), 1))
+                 command_speed=jnp.sum(jnp.where(alive, speed, 0.0)) / jnp.maximum(n, 1))
         return m
 
     return sharded_vmap(one, (None, None, None, 0, 0), mesh)
