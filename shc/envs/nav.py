@@ -413,10 +413,14 @@ class NavEnv:
                         truncated=jnp.zeros(()), metrics=metrics, info=info)
 
     def _zero_metrics(self):
-        names = ([f"reward/{n}" for n in self._scales] + [f"cost/{n}" for n in self.cost_names]
-                 + ["d_obs", "fall", "collision", "success", "timeout", "nan_reset",
-                    "self_collision", "joystick", "joystick_fall"])
-        return {n: jnp.zeros(()) for n in names}
+        """The step's metrics, all zero (reset): the same names as ``step`` writes."""
+        names = [f"reward/{n}" for n in self._scales] + [f"cost/{n}" for n in self.cost_names]
+        metrics = {n: jnp.zeros(()) for n in names}
+        no = jnp.array(False)
+        metrics.update(_event_metrics(d_obs=jnp.zeros(()), fall=no, collision=no,
+                                      reached=no, timeout=no, terminated=no, finite=~no,
+                                      self_collision=no, goal_directed=~no))
+        return metrics
 
     def step(self, params: EnvParams, state: EnvState, action: jax.Array) -> EnvState:
         info = state.info
@@ -473,16 +477,10 @@ class NavEnv:
         metrics = {f"reward/{n}": jnp.where(finite, v, 0.0).astype(jnp.float32)
                    for n, v in terms.items()}
         metrics.update({f"cost/{n}": cost[i] for i, n in enumerate(self.cost_names)})
-        metrics.update(d_obs=jnp.minimum(q.quantities.d_obs, 10.0), fall=fall.astype(jnp.float32),
-                       collision=collision.astype(jnp.float32),
-                       success=(reached & ~terminated).astype(jnp.float32),
-                       timeout=(timeout & ~terminated).astype(jnp.float32),
-                       nan_reset=(~finite).astype(jnp.float32),
-                       self_collision=q.quantities.self_collision.astype(jnp.float32),
-                       # joystick episodes apart (their means over episode ends give the
-                       # joystick share of the ends and the share that are joystick falls)
-                       joystick=(~info.goal_directed).astype(jnp.float32),
-                       joystick_fall=(fall & ~info.goal_directed).astype(jnp.float32))
+        metrics.update(_event_metrics(
+            d_obs=q.quantities.d_obs, fall=fall, collision=collision, reached=reached,
+            timeout=timeout, terminated=terminated, finite=finite,
+            self_collision=q.quantities.self_collision, goal_directed=info.goal_directed))
         obs = jax.tree.map(_finite_or_zero, obs)
         return EnvState(data=new_data, obs=obs, reward=reward, cost=cost,
                         done=done.astype(jnp.float32), truncated=truncated.astype(jnp.float32),
@@ -582,6 +580,19 @@ class NavEnv:
 class _Observed:
     quantities: rewards.StepQuantities
     collision: jax.Array
+
+
+def _event_metrics(*, d_obs, fall, collision, reached, timeout, terminated, finite,
+                   self_collision, goal_directed) -> dict[str, jax.Array]:
+    """The step's event metrics (f32 []) from its flags (bool []); ``reset``'s zeros come
+    from here too, so the two always carry the same names."""
+    f32 = lambda b: jnp.asarray(b).astype(jnp.float32)  # noqa: E731
+    return dict(d_obs=jnp.minimum(d_obs, 10.0), fall=f32(fall), collision=f32(collision),
+                success=f32(reached & ~terminated), timeout=f32(timeout & ~terminated),
+                nan_reset=f32(~finite), self_collision=f32(self_collision),
+                # joystick episodes apart (their means over episode ends give the
+                # joystick share of the ends and the share that are joystick falls)
+                joystick=f32(~goal_directed), joystick_fall=f32(fall & ~goal_directed))
 
 
 def _finite_or_zero(x):
