@@ -380,6 +380,38 @@ def test_joystick_gait_check_end_to_end(g1_env, monkeypatch, tmp_path):
     assert not list(tmp_path.glob("*.png"))
 
 
+def test_command_grid_holds_each_command_against_c_mujoco(g1_env):
+    """``bench.command_grid``: one trial per fixed command (15 steps, 5 settle steps) of
+    the zero-action policy; the env gives exactly the pinned command every step (checked
+    inside ``run_grid``), and errors and mean velocities match a C MuJoCo rollout."""
+    from bench import command_grid
+
+    cmds = command_grid.grid_commands([0.5, -0.3], [0.0, 0.2], [0.4])
+    np.testing.assert_allclose(cmds, [[0.5, 0.0, 0.4], [0.5, 0.2, 0.4],
+                                      [-0.3, 0.0, 0.4], [-0.3, 0.2, 0.4]], atol=1e-7)
+    m = command_grid.run_grid(_zero_policy(), cmds[[0, 3]], seconds=0.3, seed=2, settle_s=0.1)
+    yaws = np.asarray(jax.vmap(scenarios.joystick_layout)(
+        scenarios.joystick_keys(2, 2)).start[:, 2])
+    for i, (cmd, yaw) in enumerate(zip(cmds[[0, 3]], yaws)):
+        ref = _zero_action_reference(g1_env, float(yaw), 15)[5:]
+        assert not m["fall"][i] and not m["diverged"][i]
+        assert m["episode_time"][i] == pytest.approx(0.3, abs=1e-6)
+        assert m["tracked_steps"][i] == 10
+        assert m["lin_vel_error"][i] == pytest.approx(
+            np.linalg.norm(cmd[:2] - ref[:, :2], axis=-1).mean(), abs=2e-3)
+        assert m["yaw_rate_error"][i] == pytest.approx(np.abs(cmd[2] - ref[:, 2]).mean(),
+                                                       abs=2e-3)
+        np.testing.assert_allclose([m["mean_vx"][i], m["mean_vy"][i], m["mean_yaw_rate"][i]],
+                                   ref.mean(0), atol=2e-3)
+    md = command_grid.markdown(cmds[[0, 3]], m, 0.3).splitlines()
+    assert len(md) == 4 and md[2].startswith("| +0.50 | +0.00 | +0.40 | no | 0.3 | ")
+    assert md[3].startswith("| -0.30 | +0.20 | +0.40 | no | 0.3 | ")
+    with pytest.raises(evaluate.ArgumentError, match="commands must be"):
+        command_grid.run_grid(_zero_policy(), np.zeros((2, 2)), seconds=0.3)
+    with pytest.raises(evaluate.ArgumentError, match="numbers"):
+        command_grid._floats("0.5,fast")
+
+
 def test_gait_table_lists_the_commands_of_the_falls():
     def trial(fall, cmd):
         return dict(fall=fall, diverged=False, episode_time=3.0, lin_vel_error=0.3,

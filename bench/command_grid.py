@@ -1,0 +1,140 @@
+"""Where a policy's gait fails: flat-ground trials under fixed velocity commands.
+
+The gait check (``python -m shc.evaluate --joystick N``) samples random commands, so
+which command a fall came under is known only for the falls. This diagnostic holds
+each trial's command fixed for the whole episode (the env's ``cmd_*`` ranges pinned
+to one value, no zero commands) over a grid of (vx, vy) and yaw rates, and reports
+per command: fell or not, time walked, the linear-velocity and yaw-rate tracking
+errors (``shc.metrics.tracking_errors``, the first second left out) and the mean body
+velocity reached. Nominal env params, as in the evaluation.
+
+    python -m bench.command_grid --checkpoint training/locomotion/policy \
+        --vx -0.6,-0.3,0,0.5,1.0 --vy -0.4,0,0.4 --yaw 0 --seconds 10 --out grid.json
+
+All trials run in one jitted, vmapped call (one compile). Prints a markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from shc import evaluate
+from shc import metrics as metrics_lib
+from shc.envs import scenarios as scen
+
+
+def grid_commands(vx, vy, yaw) -> np.ndarray:
+    """f32 [N, 3]: every (vx, vy, wz) of the grid, vx slowest."""
+    return np.array(list(itertools.product(vx, vy, yaw)), np.float32).reshape(-1, 3)
+
+
+def run_grid(policy: evaluate.Policy, commands: np.ndarray, seconds: float, seed: int = 0,
+             settle_s: float = evaluate.JOYSTICK_SETTLE_S) -> dict:
+    """One trial per command row (f32 [N, 3]); returns {metric: np.ndarray [N]}."""
+    from shc.envs import nav
+
+    if policy.kind != "mjx":
+        raise evaluate.ArgumentError(f"{policy.name}: a command grid needs a checkpoint policy")
+    commands = np.asarray(commands, np.float32)
+    if commands.ndim != 2 or commands.shape[1] != 3 or len(commands) == 0:
+        raise evaluate.ArgumentError(f"commands must be [N, 3] with N > 0, got {commands.shape}")
+    dt = float(policy.env_cfg.ctrl_dt)
+    num_steps = max(1, int(round(seconds / dt)))
+    settle = int(round(settle_s / dt))
+    env = nav.NavEnv(evaluate.eval_env_config(policy.env_cfg, num_steps))
+    keys = scen.joystick_keys(seed, len(commands))
+    layouts = jax.vmap(lambda k: scen.joystick_layout(k, env.slot_kinds))(keys)
+    reset_keys = jax.vmap(lambda k: jax.random.fold_in(k, evaluate.RESET_SALT))(keys)
+    base = evaluate.eval_params(env)
+
+    def one(cmd, layout, key, policy_params, init_carry):
+        pin = lambda v: jnp.stack([v, v])  # noqa: E731  a range of one value
+        params = base.replace(cmd_lin_x=pin(cmd[0]), cmd_lin_y=pin(cmd[1]),
+                              cmd_yaw=pin(cmd[2]), cmd_zero_prob=jnp.zeros(()))
+        r = evaluate.joystick_rollout(env, params, policy.policy_fn, policy_params,
+                                      init_carry, layout, key, num_steps)
+        m = metrics_lib.tracking_errors(r["cmd"], r["lin_vel"], r["yaw_rate"], r["alive"],
+                                        settle)
+        alive = r["alive"]
+        tracked = alive & (jnp.arange(num_steps) >= settle)
+        n = jnp.maximum(jnp.sum(tracked), 1)
+        mean_v = jnp.sum(jnp.where(tracked[:, None], r["lin_vel"], 0.0), 0) / n
+        mean_w = jnp.sum(jnp.where(tracked, r["yaw_rate"], 0.0)) / n
+        m.update(fall=jnp.any(r["fall"]), diverged=jnp.any(r["diverged"]),
+                 episode_time=metrics_lib.episode_time(alive, dt),
+                 cmd_seen=r["cmd"][0], mean_vx=mean_v[0], mean_vy=mean_v[1],
+                 mean_yaw_rate=mean_w)
+        return m
+
+    t0 = time.time()
+    sweep = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None, None)))
+    out = jax.device_get(sweep(jnp.asarray(commands), layouts, reset_keys, policy.params,
+                               policy.init_carry))
+    out = {k: np.asarray(v) for k, v in out.items()}
+    # The env must have given exactly the pinned command (no zero draws, no resampling).
+    np.testing.assert_allclose(out.pop("cmd_seen"), commands, atol=1e-6)
+    out["seconds"] = np.full(len(commands), time.time() - t0)
+    return out
+
+
+def markdown(commands: np.ndarray, m: dict, seconds: float) -> str:
+    lines = [f"| vx | vy | wz | fell | time walked s (of {seconds:g}) | lin err m/s | "
+             "yaw err rad/s | mean vx | mean vy | mean wz |",
+             "|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|"]
+    f = lambda x: "n/a" if not np.isfinite(x) else f"{x:.2f}"  # noqa: E731
+    for i, c in enumerate(commands):
+        lines.append(
+            f"| {c[0]:+.2f} | {c[1]:+.2f} | {c[2]:+.2f} | {'yes' if m['fall'][i] else 'no'} | "
+            f"{m['episode_time'][i]:.1f} | {f(m['lin_vel_error'][i])} | "
+            f"{f(m['yaw_rate_error'][i])} | {m['mean_vx'][i]:+.2f} | {m['mean_vy'][i]:+.2f} | "
+            f"{m['mean_yaw_rate'][i]:+.2f} |")
+    return "\n".join(lines)
+
+
+def _floats(s: str) -> list[float]:
+    try:
+        return [float(x) for x in s.split(",") if x.strip()]
+    except ValueError as e:
+        raise evaluate.ArgumentError(f"not a comma-separated list of numbers: {s!r}") from e
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", required=True,
+                    help="[NAME=]run folder, checkpoints folder or policy export")
+    ap.add_argument("--vx", default="-0.6,-0.3,0,0.5,1.0")
+    ap.add_argument("--vy", default="-0.4,0,0.4")
+    ap.add_argument("--yaw", default="0")
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default="", help="write the per-command metrics as JSON here")
+    a = ap.parse_args(argv)
+    if not a.seconds > 0:
+        raise evaluate.ArgumentError(f"--seconds must be > 0, got {a.seconds}")
+    cmds = grid_commands(_floats(a.vx), _floats(a.vy), _floats(a.yaw))
+    policy = evaluate.checkpoint_policy(a.checkpoint)
+    m = run_grid(policy, cmds, a.seconds, a.seed)
+    print(f"[grid] {policy.name}: {len(cmds)} commands x {a.seconds:g} s in "
+          f"{m['seconds'][0]:.1f} s (compile included)", file=sys.stderr)
+    md = markdown(cmds, m, a.seconds)
+    print(md)
+    res = {"policy": policy.name, "seconds": a.seconds, "seed": a.seed,
+           "commands": cmds.tolist(),
+           "metrics": {k: v.tolist() for k, v in m.items() if k != "seconds"},
+           "markdown": md}
+    if a.out:
+        with open(a.out, "w") as fh:
+            json.dump(res, fh, indent=1)
+    return res
+
+
+if __name__ == "__main__":
+    main()
