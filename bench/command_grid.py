@@ -70,7 +70,8 @@ def run_grid(policy: evaluate.Policy, commands: np.ndarray, seconds: float, seed
         mean_w = jnp.sum(jnp.where(tracked, r["yaw_rate"], 0.0)) / n
         m.update(fall=jnp.any(r["fall"]), diverged=jnp.any(r["diverged"]),
                  episode_time=metrics_lib.episode_time(alive, dt),
-                 cmd_seen=r["cmd"][0], mean_vx=mean_v[0], mean_vy=mean_v[1],
+                 cmd_dev=jnp.max(jnp.where(alive[:, None], jnp.abs(r["cmd"] - cmd), 0.0)),
+                 mean_vx=mean_v[0], mean_vy=mean_v[1],
                  mean_yaw_rate=mean_w)
         return m
 
@@ -79,8 +80,11 @@ def run_grid(policy: evaluate.Policy, commands: np.ndarray, seconds: float, seed
     out = jax.device_get(sweep(jnp.asarray(commands), layouts, reset_keys, policy.params,
                                policy.init_carry))
     out = {k: np.asarray(v) for k, v in out.items()}
-    # The env must have given exactly the pinned command (no zero draws, no resampling).
-    np.testing.assert_allclose(out.pop("cmd_seen"), commands, atol=1e-6)
+    # The env must have given exactly the pinned command at every running step (no zero
+    # draws; resampling from a range of one value gives it again).
+    dev = out.pop("cmd_dev")
+    if not np.all(dev <= 1e-6):
+        raise AssertionError(f"the env's commands left the pinned ones by up to {dev.max():g}")
     out["seconds"] = np.full(len(commands), time.time() - t0)
     return out
 
