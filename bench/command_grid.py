@@ -27,8 +27,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from shc import evaluate
-from shc import metrics as metrics_lib
-from shc.envs import scenarios as scen
 
 
 def grid_commands(vx, vy, yaw) -> np.ndarray:
@@ -37,55 +35,44 @@ def grid_commands(vx, vy, yaw) -> np.ndarray:
 
 
 def run_grid(policy: evaluate.Policy, commands: np.ndarray, seconds: float, seed: int = 0,
-             settle_s: float = evaluate.JOYSTICK_SETTLE_S) -> dict:
-    """One trial per command row (f32 [N, 3]); returns {metric: np.ndarray [N]}."""
-    from shc.envs import nav
-
+             settle_s: float = evaluate.JOYSTICK_SETTLE_S, log=print) -> dict:
+    """One trial per command row (f32 [N, 3]) of :func:`shc.evaluate.joystick_trial`;
+    returns {metric: np.ndarray [N]}, with the velocities reached as mean_vx / mean_vy /
+    mean_yaw_rate."""
     if policy.kind != "mjx":
         raise evaluate.ArgumentError(f"{policy.name}: a command grid needs a checkpoint policy")
     commands = np.asarray(commands, np.float32)
     if commands.ndim != 2 or commands.shape[1] != 3 or len(commands) == 0:
         raise evaluate.ArgumentError(f"commands must be [N, 3] with N > 0, got {commands.shape}")
     dt = float(policy.env_cfg.ctrl_dt)
-    num_steps = max(1, int(round(seconds / dt)))
     settle = int(round(settle_s / dt))
-    env = nav.NavEnv(evaluate.eval_env_config(policy.env_cfg, num_steps))
-    keys = scen.joystick_keys(seed, len(commands))
-    layouts = jax.vmap(lambda k: scen.joystick_layout(k, env.slot_kinds))(keys)
-    reset_keys = jax.vmap(lambda k: jax.random.fold_in(k, evaluate.RESET_SALT))(keys)
+    env, num_steps, layouts, reset_keys = evaluate.joystick_batch(
+        policy.env_cfg, len(commands), seed, seconds)
     base = evaluate.eval_params(env)
 
     def one(cmd, layout, key, policy_params, init_carry):
         pin = lambda v: jnp.stack([v, v])  # noqa: E731  a range of one value
         params = base.replace(cmd_lin_x=pin(cmd[0]), cmd_lin_y=pin(cmd[1]),
                               cmd_yaw=pin(cmd[2]), cmd_zero_prob=jnp.zeros(()))
-        r = evaluate.joystick_rollout(env, params, policy.policy_fn, policy_params,
-                                      init_carry, layout, key, num_steps)
-        m = metrics_lib.tracking_errors(r["cmd"], r["lin_vel"], r["yaw_rate"], r["alive"],
-                                        settle)
-        alive = r["alive"]
-        tracked = alive & (jnp.arange(num_steps) >= settle)
-        n = jnp.maximum(jnp.sum(tracked), 1)
-        mean_v = jnp.sum(jnp.where(tracked[:, None], r["lin_vel"], 0.0), 0) / n
-        mean_w = jnp.sum(jnp.where(tracked, r["yaw_rate"], 0.0)) / n
-        m.update(fall=jnp.any(r["fall"]), diverged=jnp.any(r["diverged"]),
-                 episode_time=metrics_lib.episode_time(alive, dt),
-                 cmd_dev=jnp.max(jnp.where(alive[:, None], jnp.abs(r["cmd"] - cmd), 0.0)),
-                 mean_vx=mean_v[0], mean_vy=mean_v[1],
-                 mean_yaw_rate=mean_w)
-        return m
+        return evaluate.joystick_trial(env, params, policy.policy_fn, policy_params,
+                                       init_carry, layout, key, num_steps, settle)
 
     t0 = time.time()
     sweep = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None, None)))
     out = jax.device_get(sweep(jnp.asarray(commands), layouts, reset_keys, policy.params,
                                policy.init_carry))
     out = {k: np.asarray(v) for k, v in out.items()}
-    # The env must have given exactly the pinned command at every running step (no zero
-    # draws; resampling from a range of one value gives it again).
-    dev = out.pop("cmd_dev")
-    if not np.all(dev <= 1e-6):
-        raise AssertionError(f"the env's commands left the pinned ones by up to {dev.max():g}")
-    out["seconds"] = np.full(len(commands), time.time() - t0)
+    log(f"[grid] {policy.name}: {len(commands)} commands x {num_steps} steps in "
+        f"{time.time() - t0:.1f} s (compile included)")
+    # The env must have given exactly the pinned command at every running step: it is
+    # the last one's, and no change restarted the settle window (resampling from a range
+    # of one value gives it again; no zero draws).
+    end = np.stack([out["end_cmd_x"], out["end_cmd_y"], out["end_cmd_yaw"]], -1)
+    running = np.round(out["episode_time"] / dt).astype(np.int64)
+    if not (np.allclose(end, commands, atol=1e-6)
+            and np.all(out["tracked_steps"] == np.maximum(running - settle, 0))):
+        raise AssertionError("the env's commands left the pinned ones")
+    out["mean_vx"], out["mean_vy"] = out.pop("mean_lin_vel").T
     return out
 
 
@@ -93,13 +80,13 @@ def markdown(commands: np.ndarray, m: dict, seconds: float) -> str:
     lines = [f"| vx | vy | wz | fell | time walked s (of {seconds:g}) | lin err m/s | "
              "yaw err rad/s | mean vx | mean vy | mean wz |",
              "|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|"]
-    f = lambda x: "n/a" if not np.isfinite(x) else f"{x:.2f}"  # noqa: E731
+    f = lambda x, sign="": "n/a" if not np.isfinite(x) else f"{x:{sign}.2f}"  # noqa: E731
     for i, c in enumerate(commands):
         lines.append(
             f"| {c[0]:+.2f} | {c[1]:+.2f} | {c[2]:+.2f} | {'yes' if m['fall'][i] else 'no'} | "
             f"{m['episode_time'][i]:.1f} | {f(m['lin_vel_error'][i])} | "
-            f"{f(m['yaw_rate_error'][i])} | {m['mean_vx'][i]:+.2f} | {m['mean_vy'][i]:+.2f} | "
-            f"{m['mean_yaw_rate'][i]:+.2f} |")
+            f"{f(m['yaw_rate_error'][i])} | {f(m['mean_vx'][i], '+')} | "
+            f"{f(m['mean_vy'][i], '+')} | {f(m['mean_yaw_rate'][i], '+')} |")
     return "\n".join(lines)
 
 
@@ -125,14 +112,12 @@ def main(argv=None) -> dict:
         raise evaluate.ArgumentError(f"--seconds must be > 0, got {a.seconds}")
     cmds = grid_commands(_floats(a.vx), _floats(a.vy), _floats(a.yaw))
     policy = evaluate.checkpoint_policy(a.checkpoint)
-    m = run_grid(policy, cmds, a.seconds, a.seed)
-    print(f"[grid] {policy.name}: {len(cmds)} commands x {a.seconds:g} s in "
-          f"{m['seconds'][0]:.1f} s (compile included)", file=sys.stderr)
+    m = run_grid(policy, cmds, a.seconds, a.seed, log=lambda s: print(s, file=sys.stderr))
     md = markdown(cmds, m, a.seconds)
     print(md)
     res = {"policy": policy.name, "seconds": a.seconds, "seed": a.seed,
            "commands": cmds.tolist(),
-           "metrics": {k: v.tolist() for k, v in m.items() if k != "seconds"},
+           "metrics": {k: v.tolist() for k, v in m.items()},
            "markdown": md}
     if a.out:
         with open(a.out, "w") as fh:

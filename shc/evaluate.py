@@ -232,30 +232,51 @@ def joystick_rollout(env, env_params, policy_fn, policy_params, init_carry, layo
                           num_steps, record)
 
 
+def joystick_trial(env, env_params, policy_fn, policy_params, init_carry, layout, key,
+                   num_steps: int, settle_steps: int) -> dict:
+    """Metrics of one flat-ground joystick trial (:func:`joystick_rollout`): fall,
+    diverged, episode_time, the :func:`shc.metrics.tracking_errors` (``settle_steps``
+    after each command change left out), command_speed, and end_cmd_x / _y / _yaw: the
+    command of the last running step, i.e. the one a fall came under."""
+    dt = float(env.cfg.ctrl_dt)
+    r = joystick_rollout(env, env_params, policy_fn, policy_params, init_carry, layout,
+                         key, num_steps)
+    m = metrics_lib.tracking_errors(r["cmd"], r["lin_vel"], r["yaw_rate"], r["alive"],
+                                    settle_steps)
+    alive = r["alive"]  # a prefix of the steps: frozen once the episode ended
+    n = jnp.sum(alive)
+    speed = jnp.linalg.norm(r["cmd"][:, :2], axis=-1)
+    end_cmd = r["cmd"][jnp.maximum(n - 1, 0)]  # the episode's last running step
+    m.update(fall=jnp.any(r["fall"]), diverged=jnp.any(r["diverged"]),
+             end_cmd_x=end_cmd[0], end_cmd_y=end_cmd[1], end_cmd_yaw=end_cmd[2],
+             episode_time=metrics_lib.episode_time(alive, dt),
+             command_speed=jnp.sum(jnp.where(alive, speed, 0.0)) / jnp.maximum(n, 1))
+    return m
+
+
 def make_joystick_sweep(env, policy_fn: Callable, num_steps: int, settle_steps: int,
                         mesh=None) -> Callable:
     """``sweep(env_params, policy_params, init_carry, layouts, keys) -> metrics {name:
-    [N]}`` (fall, diverged, episode_time, lin_vel_error, yaw_rate_error,
-    tracked_steps, command_speed, and end_cmd_x / _y / _yaw: the command of the last
-    running step, i.e. the one a fall came under), jitted, the trials split over ``mesh``."""
-    dt = float(env.cfg.ctrl_dt)
+    [N]}`` of :func:`joystick_trial`, jitted, the trials split over ``mesh``."""
 
     def one(env_params, policy_params, init_carry, layout, key):
-        r = joystick_rollout(env, env_params, policy_fn, policy_params, init_carry, layout,
-                             key, num_steps)
-        m = metrics_lib.tracking_errors(r["cmd"], r["lin_vel"], r["yaw_rate"], r["alive"],
-                                        settle_steps)
-        alive = r["alive"]  # a prefix of the steps: frozen once the episode ended
-        n = jnp.sum(alive)
-        speed = jnp.linalg.norm(r["cmd"][:, :2], axis=-1)
-        end_cmd = r["cmd"][jnp.maximum(n - 1, 0)]  # the episode's last running step
-        m.update(fall=jnp.any(r["fall"]), diverged=jnp.any(r["diverged"]),
-                 end_cmd_x=end_cmd[0], end_cmd_y=end_cmd[1], end_cmd_yaw=end_cmd[2],
-                 episode_time=metrics_lib.episode_time(alive, dt),
-                 command_speed=jnp.sum(jnp.where(alive, speed, 0.0)) / jnp.maximum(n, 1))
-        return m
+        return joystick_trial(env, env_params, policy_fn, policy_params, init_carry, layout,
+                              key, num_steps, settle_steps)
 
     return sharded_vmap(one, (None, None, None, 0, 0), mesh)
+
+
+def joystick_batch(env_cfg, trials: int, seed: int, seconds: float):
+    """What ``trials`` flat-ground joystick trials of ``seconds`` need: ``(env,
+    num_steps, layouts, reset_keys)``, the env's time-out beyond the episode."""
+    from shc.envs import nav
+
+    num_steps = max(1, int(round(seconds / float(env_cfg.ctrl_dt))))
+    env = nav.NavEnv(eval_env_config(env_cfg, num_steps))
+    keys = scen.joystick_keys(seed, trials)
+    layouts = jax.vmap(lambda k: scen.joystick_layout(k, env.slot_kinds))(keys)
+    reset_keys = jax.vmap(lambda k: jax.random.fold_in(k, RESET_SALT))(keys)
+    return env, num_steps, layouts, reset_keys
 
 
 JOYSTICK_METRICS = ("fall", "diverged", "episode_time", "lin_vel_error", "yaw_rate_error",
@@ -269,15 +290,9 @@ def run_joystick(policy: Policy, trials: int, seed: int, *, seconds: float | Non
     ``scenarios.JOYSTICK_TIME_S`` at nominal env params (commands from the env's
     ``cmd_*`` ranges, resampled every ``cmd_resample`` steps). Returns per-trial
     metrics {name: np.ndarray [trials]}."""
-    from shc.envs import nav
-
     dt = float(policy.env_cfg.ctrl_dt)
     seconds = scen.JOYSTICK_TIME_S if seconds is None else float(seconds)
-    num_steps = max(1, int(round(seconds / dt)))
-    env = nav.NavEnv(eval_env_config(policy.env_cfg, num_steps))
-    keys = scen.joystick_keys(seed, trials)
-    layouts = jax.vmap(lambda k: scen.joystick_layout(k, env.slot_kinds))(keys)
-    reset_keys = jax.vmap(lambda k: jax.random.fold_in(k, RESET_SALT))(keys)
+    env, num_steps, layouts, reset_keys = joystick_batch(policy.env_cfg, trials, seed, seconds)
     t0 = time.time()
     sweep = make_joystick_sweep(env, policy.policy_fn, num_steps,
                                 int(round(JOYSTICK_SETTLE_S / dt)), mesh=mesh)

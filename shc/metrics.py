@@ -153,8 +153,9 @@ def tracking_errors(cmd, lin_vel, yaw_rate, alive, settle_steps: int) -> dict:
         yaw_rate: f32 [T] base yaw rate after step t; alive: bool [T];
       settle_steps: steps after a command change (and after the start) left out.
     Returns:
-      {"lin_vel_error": m/s, "yaw_rate_error": rad/s (NaN when no step counts),
-       "tracked_steps": i32 number of steps that counted}.
+      {"lin_vel_error": m/s, "yaw_rate_error": rad/s, "mean_lin_vel": f32 [2] m/s and
+       "mean_yaw_rate": rad/s, the velocities reached (all means over the steps that
+       counted, NaN when none), "tracked_steps": i32 number of steps that counted}.
     """
     c = _f(cmd)
     t = jnp.arange(c.shape[0])
@@ -167,6 +168,7 @@ def tracking_errors(cmd, lin_vel, yaw_rate, alive, settle_steps: int) -> dict:
     mean = lambda e: jnp.where(n > 0, jnp.sum(jnp.where(valid, e, 0.0)) / jnp.maximum(n, 1),  # noqa: E731
                                jnp.nan)
     return {"lin_vel_error": mean(lin), "yaw_rate_error": mean(yaw),
+            "mean_lin_vel": jax.vmap(mean, 1)(_f(lin_vel)), "mean_yaw_rate": mean(_f(yaw_rate)),
             "tracked_steps": n.astype(jnp.int32)}
 
 
