@@ -154,6 +154,35 @@ def test_warm_start_from_a_policy_export(setup, tmp_path):
         ckpt_lib.warm_start(fresh, full, learner.spec)
 
 
+def test_ship_policy_drops_the_critics_of_an_export(setup, tmp_path, capsys):
+    # policies/<name> is the actor-only copy of a run's export with critics: the same
+    # bytes an actor-only export of the same parameters would hold, config and step kept.
+    cfg, env, learner = setup
+    a = jax.device_get(learner.train_step(learner.init(jax.random.PRNGKey(23)))[0])
+    full = ckpt_lib.export_policy(str(tmp_path / "full"), a.params, a.normalizer, cfg,
+                                  learner.spec, critics=True, step=1)
+    actor = ckpt_lib.export_policy(str(tmp_path / "actor"), a.params, a.normalizer, cfg,
+                                   learner.spec, step=1)
+    assert ckpt_lib.main(["ship", full, str(tmp_path / "shipped")]) == 0
+    assert "actor + normalizer" in capsys.readouterr().out
+    shipped = tmp_path / "shipped"
+    read = lambda d, f: open(os.path.join(d, f), "rb").read()  # noqa: E731
+    assert read(shipped, ckpt_lib.POLICY_FILE) == read(actor, ckpt_lib.POLICY_FILE)
+    assert len(read(shipped, ckpt_lib.POLICY_FILE)) < len(read(full, ckpt_lib.POLICY_FILE))
+    meta = json.loads(read(shipped, ckpt_lib.POLICY_META))
+    want = json.loads(read(actor, ckpt_lib.POLICY_META))
+    assert meta.pop("shipped_from") == full
+    assert meta == want  # includes_critics False, crc32 of the new blob, step 1
+    obs = jax.tree.map(lambda x: x[0], a.rollout.env_state.obs)
+    acts = [np.asarray(jax.jit(p)(q, c, obs)[0])
+            for p, q, c in (load_policy(full), load_policy(str(shipped)))]
+    np.testing.assert_array_equal(acts[0], acts[1])
+    with pytest.raises(CheckpointError, match="not a policy export"):
+        ckpt_lib.ship_policy(str(tmp_path), str(tmp_path / "x"))
+    with pytest.raises(CheckpointError, match="both"):
+        ckpt_lib.ship_policy(full, full)
+
+
 def test_critic_warmup_leaves_the_actor_as_it_is(setup):
     cfg, env, _ = setup
     cfg = copy.deepcopy(cfg)

@@ -534,6 +534,36 @@ def export_policy(directory: str, params, normalizer, cfg, spec: Mapping,
     return directory
 
 
+def ship_policy(src: str, dst: str) -> str:
+    """Write the actor-only copy of the policy export ``src`` to ``dst`` (``policies/<name>``).
+
+    A training run's export may hold its critics (``export_critics``: the repository's
+    resumable copy of the run, 6.6 MB for the G1); what is shipped for inference holds
+    the actor and the normalizer only (3.9 MB). The config and spec are kept, the step
+    too; ``shipped_from`` records ``src``. Raises :class:`CheckpointError` if ``src`` is
+    not a readable export or ``dst`` is ``src``.
+    """
+    from shc.agents.networks import actor_params
+
+    if not is_export(src):
+        raise CheckpointError(f"{src} is not a policy export (no {POLICY_FILE})")
+    if os.path.abspath(src) == os.path.abspath(dst):
+        raise CheckpointError(f"ship_policy: source and destination are both {src}")
+    meta, blob = _read_export(src)
+    try:
+        state = flax.serialization.msgpack_restore(blob)
+    except Exception as e:  # noqa: BLE001
+        raise CheckpointError(f"policy export {src} is corrupted: {e}") from e
+    state["params"] = actor_params(state["params"])
+    blob = flax.serialization.msgpack_serialize(state)
+    meta = dict(meta, format_version=EXPORT_FORMAT_VERSION, includes_critics=False,
+                crc32=zlib.crc32(blob) & 0xFFFFFFFF, shipped_from=os.fspath(src))
+    os.makedirs(dst, exist_ok=True)
+    _atomic_write(os.path.join(dst, POLICY_FILE), blob)
+    _atomic_write(os.path.join(dst, POLICY_META), json.dumps(meta, indent=1).encode())
+    return dst
+
+
 def _networks_from_meta(meta: Mapping):
     from shc.agents import networks as nets_lib
     from shc.agents import normalizer as norm_lib
@@ -645,3 +675,23 @@ def load_policy(checkpoint_dir: str, step: int | None = None):
         params = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), out)
     params = jax.tree.map(jnp.asarray, params)
     return make_policy_fn(networks, obs_clip), params, networks.init_carry(())
+
+
+def main(argv=None) -> int:
+    """``python -m shc.agents.checkpoint ship SRC DST``: see :func:`ship_policy`."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m shc.agents.checkpoint")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    sp = sub.add_parser("ship", help="actor-only copy of a policy export (policies/<name>)")
+    sp.add_argument("src")
+    sp.add_argument("dst")
+    args = ap.parse_args(argv)
+    out = ship_policy(args.src, args.dst)
+    size = sum(os.path.getsize(os.path.join(out, f)) for f in (POLICY_FILE, POLICY_META))
+    print(f"wrote {out} ({size / 1e6:.1f} MB, actor + normalizer)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
