@@ -520,15 +520,21 @@ def export_policy(directory: str, params, normalizer, cfg, spec: Mapping,
     """
     from shc.agents.networks import actor_params
 
-    os.makedirs(directory, exist_ok=True)
     kept = dict(params) if critics else actor_params(params)
     blob = flax.serialization.to_bytes(
         parallel.to_host({"params": kept, "normalizer": normalizer}))
     meta = {"format_version": EXPORT_FORMAT_VERSION, "config": config_to_dict(cfg),
             "spec": json.loads(json.dumps(spec)), "normalizer_keys": sorted(normalizer or {}),
-            "includes_critics": bool(critics), "crc32": zlib.crc32(blob) & 0xFFFFFFFF}
+            "includes_critics": bool(critics)}
     if step is not None:
         meta["step"] = int(step)
+    return _write_export(directory, blob, meta)
+
+
+def _write_export(directory: str, blob: bytes, meta: dict) -> str:
+    """Write ``policy.msgpack`` and ``policy.json`` (``meta`` + the blob's CRC32) atomically."""
+    os.makedirs(directory, exist_ok=True)
+    meta = dict(meta, crc32=zlib.crc32(blob) & 0xFFFFFFFF)
     _atomic_write(os.path.join(directory, POLICY_FILE), blob)
     _atomic_write(os.path.join(directory, POLICY_META), json.dumps(meta, indent=1).encode())
     return directory
@@ -555,13 +561,9 @@ def ship_policy(src: str, dst: str) -> str:
     except Exception as e:  # noqa: BLE001
         raise CheckpointError(f"policy export {src} is corrupted: {e}") from e
     state["params"] = actor_params(state["params"])
-    blob = flax.serialization.msgpack_serialize(state)
     meta = dict(meta, format_version=EXPORT_FORMAT_VERSION, includes_critics=False,
-                crc32=zlib.crc32(blob) & 0xFFFFFFFF, shipped_from=os.fspath(src))
-    os.makedirs(dst, exist_ok=True)
-    _atomic_write(os.path.join(dst, POLICY_FILE), blob)
-    _atomic_write(os.path.join(dst, POLICY_META), json.dumps(meta, indent=1).encode())
-    return dst
+                shipped_from=os.fspath(src))
+    return _write_export(dst, flax.serialization.msgpack_serialize(state), meta)
 
 
 def _networks_from_meta(meta: Mapping):
