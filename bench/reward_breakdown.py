@@ -1,14 +1,21 @@
-"""Per-term rewards and costs of a policy in flat-ground joystick episodes.
+"""Per-term rewards and costs of a policy in flat-ground joystick episodes, or in the
+training curriculum's obstacle layouts at a given level.
 
     python -m bench.reward_breakdown --checkpoint training/locomotion/policy [--envs 4] [--steps 200]
+    python -m bench.reward_breakdown --checkpoint training/locomotion/policy --level 0.5
 
 Runs ``--envs`` joystick episodes (``scenarios.joystick_layout``, the env samples the
-commands) of ``--steps`` control steps with the deterministic policy, and prints, per
+commands) of ``--steps`` control steps with the deterministic policy, or with ``--level L``
+goal-directed episodes on ``scenarios.training_layout`` at difficulty L (the checkpoint's
+layout config, joystick episodes left out), and prints, per
 term of the env's reward table, the mean over the steps the robots were up of the
 unscaled term and of ``scale * term`` (the per-step reward is ``ctrl_dt`` times their
-sum, clipped at 0 except the termination term). It shows which terms a policy earns and
-pays, e.g. whether it is penalized for short steps (``feet_air_time`` < 0). A CPU
-diagnostic: 4 envs x 200 steps compile and run in ~40 s on 2 cores.
+sum, clipped at 0 except the termination term), and the mean of each per-step cost, with
+how each episode ended (fall, collision, goal reached). It shows which terms a policy
+earns and pays, e.g. whether it is penalized for short steps (``feet_air_time`` < 0), and,
+with ``--level``, what the costs and comfort terms of an obstacle stage start at for a
+given policy. The env's default (training) params: randomized dynamics, pushes and
+sensor noise. A CPU diagnostic: 4 envs x 200 steps compile and run in ~40 s on 2 cores.
 """
 
 from __future__ import annotations
@@ -17,27 +24,42 @@ import argparse
 import time
 
 import jax
+import ml_collections
 import numpy as np
 
 
-def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1) -> dict:
-    """{"alive_steps": [envs], "falls": [envs], "terms": {name: (term, scale * term)},
-    "costs": {name: mean}} over the alive steps of ``envs`` joystick episodes."""
+def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
+              level: float | None = None) -> dict:
+    """{"alive_steps": [envs], "falls": [envs], "collisions": [envs], "reached": [envs],
+    "terms": {name: (term, scale * term)}, "costs": {name: mean}} over the alive steps of
+    ``envs`` joystick episodes (``level`` None) or training layouts at difficulty ``level``."""
     from shc import evaluate
     from shc.agents import load_policy
     from shc.envs import nav, scenarios
 
-    env = nav.NavEnv(evaluate.load_env_config(checkpoint))
+    if level is not None and not 0.0 <= level <= 1.0:
+        raise ValueError(f"--level must be a curriculum difficulty in [0, 1], got {level}")
+    env_cfg = evaluate.load_env_config(checkpoint)
+    env = nav.NavEnv(env_cfg)
     params = env.default_params()
     policy_fn, pp, carry0 = load_policy(checkpoint)
+    layout_cfg = ml_collections.ConfigDict(env_cfg.layout.to_dict())
+    layout_cfg.joystick_prob = 0.0
 
     def one(key):
         def record(prev, st, alive):
-            return dict(alive=alive, fall=alive & (st.metrics["fall"] > 0),
-                        **{k: v for k, v in st.metrics.items()
-                           if k.startswith(("reward/", "cost/"))})
+            m = st.metrics
+            return dict(alive=alive, fall=alive & (m["fall"] > 0),
+                        collision=alive & (m["collision"] > 0),
+                        reached=alive & (m["success"] > 0),
+                        **{k: v for k, v in m.items() if k.startswith(("reward/", "cost/"))})
 
-        state = env.reset_to_layout(params, key, scenarios.joystick_layout(key))
+        k_layout, key = jax.random.split(key)
+        if level is None:
+            layout = scenarios.joystick_layout(k_layout, env.slot_kinds)
+        else:
+            layout = scenarios.training_layout(k_layout, env.slot_kinds, layout_cfg, level)
+        state = env.reset_to_layout(params, key, layout)
         return evaluate.frozen_rollout(env, params, policy_fn, pp, carry0, state, steps,
                                         steps, record)
 
@@ -50,6 +72,8 @@ def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1) -
     scales = env.reward_scales
     return {"alive_steps": alive.sum(1).astype(int).tolist(),
             "falls": np.asarray(rec["fall"]).sum(1).astype(int).tolist(),
+            "collisions": np.asarray(rec["collision"]).sum(1).astype(int).tolist(),
+            "reached": np.asarray(rec["reached"]).sum(1).astype(int).tolist(),
             "terms": {k[7:]: (v, scales.get(k[7:], 0.0) * v) for k, v in mean.items()
                       if k.startswith("reward/")},
             "costs": {k[5:]: v for k, v in mean.items() if k.startswith("cost/")}}
@@ -61,11 +85,16 @@ def main(argv=None) -> int:
     ap.add_argument("--envs", type=int, default=4)
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--level", type=float, default=None,
+                    help="curriculum difficulty in [0, 1]: goal episodes on training layouts "
+                         "(default: flat-ground joystick episodes)")
     args = ap.parse_args(argv)
     t0 = time.time()
-    out = breakdown(args.checkpoint, args.envs, args.steps, args.seed)
-    print(f"{args.envs} joystick episodes x {args.steps} steps ({time.time() - t0:.0f} s): "
-          f"steps up {out['alive_steps']}, falls {out['falls']}")
+    out = breakdown(args.checkpoint, args.envs, args.steps, args.seed, args.level)
+    kind = "joystick episodes" if args.level is None else f"level-{args.level:g} layouts"
+    print(f"{args.envs} {kind} x {args.steps} steps ({time.time() - t0:.0f} s): "
+          f"steps alive {out['alive_steps']}, falls {out['falls']}, "
+          f"collisions {out['collisions']}, goals {out['reached']}")
     print(f"{'term':28s} {'term':>12s} {'scale*term':>11s}")
     for k, (v, sv) in sorted(out["terms"].items(), key=lambda kv: kv[1][1]):
         print(f"{k:28s} {v:12.5g} {sv:+11.4f}")

@@ -7,6 +7,8 @@ that every row is produced with a positive, finite throughput and the JSON is wr
 import json
 import math
 
+import pytest
+
 from bench import run as bench_run
 
 
@@ -88,6 +90,7 @@ def test_reward_breakdown_of_the_committed_policy():
     out = reward_breakdown.breakdown(os.path.join(root, "training", "locomotion", "policy"),
                                      envs=2, steps=5)
     assert len(out["alive_steps"]) == 2 and all(1 <= n <= 5 for n in out["alive_steps"])
+    assert out["collisions"] == [0, 0] and out["reached"] == [0, 0]  # no obstacle, no goal
     terms = out["terms"]
     assert {"tracking_lin_vel", "tangential_avoidance", "proxemic_comfort", "feet_air_time",
             "termination"} <= set(terms)
@@ -97,3 +100,10 @@ def test_reward_breakdown_of_the_committed_policy():
     assert out["costs"]["distance"] == 0.0 and out["costs"]["cbf"] == 0.0
     assert 0.0 < terms["tracking_lin_vel"][0] <= 1.0   # exp(-error^2 / sigma): in (0, 1]
     assert math.isclose(terms["tracking_lin_vel"][1], 2.0 * terms["tracking_lin_vel"][0])
+
+
+def test_reward_breakdown_rejects_a_level_outside_the_curriculum():
+    from bench import reward_breakdown
+
+    with pytest.raises(ValueError, match="level"):
+        reward_breakdown.breakdown("unused", level=1.5)
