@@ -18,8 +18,10 @@ from shc.agents import checkpoint as ckpt_lib
 from shc.agents import load_policy
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-COMMITTED = sorted(glob.glob(os.path.join(ROOT, "training", "*", "policy"))
-                   + glob.glob(os.path.join(ROOT, "policies", "*")))
+# shipped policies first: the CLI test below evaluates the first one (issue 7: "CI runs a
+# short evaluation of the shipped policy"), a training run's export while none is shipped
+COMMITTED = (sorted(glob.glob(os.path.join(ROOT, "policies", "*")))
+             + sorted(glob.glob(os.path.join(ROOT, "training", "*", "policy"))))
 MAX_BYTES = 5_000_000             # actor + normalizer (a G1 policy: 3.9 MB)
 MAX_BYTES_WITH_CRITICS = 8_000_000  # every parameter + normalizer (a G1 run: 6.6 MB)
 
