@@ -31,7 +31,8 @@ import numpy as np
 def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
               level: float | None = None) -> dict:
     """{"alive_steps": [envs], "falls": [envs], "collisions": [envs], "reached": [envs],
-    "terms": {name: (term, scale * term)}, "costs": {name: mean}} over the alive steps of
+    "terms": {name: (term, scale * term)}, "costs": {name: mean}, "base_acc": {"norm_xy",
+    "positive_part_fixed_dirs"} (m/s^2)} over the alive steps of
     ``envs`` joystick episodes (``level`` None) or training layouts at difficulty ``level``."""
     from shc import evaluate
     from shc.agents import load_policy
@@ -51,7 +52,7 @@ def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
             m = st.metrics
             return dict(alive=alive, fall=alive & (m["fall"] > 0),
                         collision=alive & (m["collision"] > 0),
-                        reached=alive & (m["success"] > 0),
+                        reached=alive & (m["success"] > 0), vel_xy=st.data.qvel[:2],
                         **{k: v for k, v in m.items() if k.startswith(("reward/", "cost/"))})
 
         k_layout, key = jax.random.split(key)
@@ -70,13 +71,28 @@ def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
     mean = {k: float((np.asarray(v) * alive).sum() / n) for k, v in rec.items()
             if k.startswith(("reward/", "cost/"))}
     scales = env.reward_scales
+    # The base's horizontal acceleration, by finite differences of the free joint's world
+    # velocity over one control step (as the env's approach_acceleration term takes it),
+    # on steps alive with the step before: its mean norm, and the mean of its positive
+    # part along 8 fixed horizontal directions (for an acceleration with no preferred
+    # direction, what max(0, -a.eta) averages to with eta unrelated to the motion).
+    vel = np.asarray(rec["vel_xy"], np.float64)                       # [envs, T, 2]
+    acc = np.diff(vel, axis=1) / float(env.cfg.ctrl_dt)               # [envs, T-1, 2]
+    both = alive[:, 1:] * alive[:, :-1]
+    ang = np.arange(8) * np.pi / 4
+    dirs = np.stack([np.cos(ang), np.sin(ang)], -1)                   # [8, 2]
+    pos = np.maximum(0.0, acc @ dirs.T).mean(-1)                      # [envs, T-1]
+    m = max(both.sum(), 1.0)
+    base_acc = {"norm_xy": float((np.linalg.norm(acc, axis=-1) * both).sum() / m),
+                "positive_part_fixed_dirs": float((pos * both).sum() / m)}
     return {"alive_steps": alive.sum(1).astype(int).tolist(),
             "falls": np.asarray(rec["fall"]).sum(1).astype(int).tolist(),
             "collisions": np.asarray(rec["collision"]).sum(1).astype(int).tolist(),
             "reached": np.asarray(rec["reached"]).sum(1).astype(int).tolist(),
             "terms": {k[7:]: (v, scales.get(k[7:], 0.0) * v) for k, v in mean.items()
                       if k.startswith("reward/")},
-            "costs": {k[5:]: v for k, v in mean.items() if k.startswith("cost/")}}
+            "costs": {k[5:]: v for k, v in mean.items() if k.startswith("cost/")},
+            "base_acc": base_acc}
 
 
 def main(argv=None) -> int:
@@ -101,6 +117,9 @@ def main(argv=None) -> int:
     print(f"{'sum':28s} {'':12s} {sum(sv for _, sv in out['terms'].values()):+11.4f}")
     for k, v in out["costs"].items():
         print(f"cost/{k:23s} {v:12.5g}")
+    a = out["base_acc"]
+    print(f"base acceleration (xy, m/s^2): mean norm {a['norm_xy']:.3f}, mean positive part "
+          f"along a fixed direction {a['positive_part_fixed_dirs']:.3f}")
     return 0
 
 
