@@ -92,7 +92,8 @@ def test_reward_breakdown_of_the_committed_policy():
     assert len(out["alive_steps"]) == 2 and all(1 <= n <= 5 for n in out["alive_steps"])
     assert out["collisions"] == [0, 0] and out["reached"] == [0, 0]  # no obstacle, no goal
     acc = out["base_acc"]  # mean over 8 directions of max(0, a.e) is at most |a|
-    assert 0.0 <= acc["positive_part_fixed_dirs"] <= acc["norm_xy"] and math.isfinite(acc["norm_xy"])
+    assert math.isfinite(acc["norm_xy"])
+    assert 0.0 <= acc["positive_part_fixed_dirs"] <= acc["norm_xy"]
     terms = out["terms"]
     assert {"tracking_lin_vel", "tangential_avoidance", "proxemic_comfort", "feet_air_time",
             "termination"} <= set(terms)
