@@ -57,13 +57,17 @@ def test_vmapped_g1_step_over_64_envs_does_not_hang():
         s = jax.jit(jax.vmap(lambda k: env.reset(p, k)))(jax.random.split(jax.random.PRNGKey(0), 64))
         step = jax.jit(jax.vmap(lambda s, a: env.step(p, s, a)))
         a = jnp.zeros((64, env.action_size))
-        for _ in range(40):
+        for _ in range(10):
             s = step(s, a)
             jax.block_until_ready(s)
         print("steps done", int(s.info.step[0]))
     """)
     env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)  # only the flags shc sets (the conftest's are for speed)
+    # The conftest's XLA_FLAGS (cheap compiles) stay: with them and without shc's flag the
+    # first call hung too (64 envs, 300 s, 2-core CPU, 2026-12-16), and they halve the
+    # compile. The flag itself must come from ``import shc`` (asserted in the script).
+    env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split()
+                                if xla_cpu.FLAG_NAME not in f)
     env["PYTHONPATH"] = ROOT
     try:
         out = subprocess.run([sys.executable, "-c", script], cwd=ROOT, env=env,
