@@ -64,8 +64,8 @@ def test_vmapped_g1_step_over_64_envs_does_not_hang():
     """)
     env = dict(os.environ)
     # The conftest's XLA_FLAGS (cheap compiles) stay: with them and without shc's flag the
-    # first call hung too (64 envs, 300 s, 2-core CPU, 2026-12-16), and they halve the
-    # compile. The flag itself must come from ``import shc`` (asserted in the script).
+    # first call hung too (64 envs, 300 s, 2-core CPU, 2026-12-16), and the test takes 90 s
+    # instead of 136 s. shc's flag must come from ``import shc`` (asserted in the script).
     env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split()
                                 if xla_cpu.FLAG_NAME not in f)
     env["PYTHONPATH"] = ROOT
