@@ -6,17 +6,36 @@
 #   training/<run>/policy/                      its latest export (committed)
 #   training/<run>/log.jsonl                    the new chunk lines appended (committed)
 #   bench/results/<date>_<card>_train_<run>_chunk<N>.log   the raw log (committed)
+# A call killed at its time limit sends back only what gpu_train.sh's mirror had packed:
+# the run as of its last checkpoint, no export, no chunks_<run>.jsonl. Then the chunk's
+# line comes from the run's chunk_partial.json (marked killed; shc.train appends the same
+# line to the run's own chunks.jsonl when it resumes) and training/<run>/policy stays.
 set -euo pipefail
 F=$1; R=$2; CARD=${3:-gpu}
-[ -f "$F/chunks_$R.jsonl" ] || { echo "no $F/chunks_$R.jsonl: the call trained no step" >&2; exit 1; }
+ls "$F/$R".tgz.* >/dev/null 2>&1 || { echo "no $F/$R.tgz.*: the call sent back no checkpoint" >&2; exit 1; }
 mkdir -p .carry training/"$R"/policy
+rm -rf /tmp/collect_"$R" && mkdir -p /tmp/collect_"$R"
+cat "$F/$R".tgz.* | tar xz -C /tmp/collect_"$R"  # check the parts before replacing anything
 rm -f .carry/"$R".tgz.* && cp "$F/$R".tgz.* .carry/ && chmod u+w .carry/"$R".tgz.*
 if [ -f "$F/jaxcache.tgz" ]; then rm -f .carry/jaxcache.tgz; cp "$F/jaxcache.tgz" .carry/; chmod u+w .carry/jaxcache.tgz; fi
-rm -rf runs/"$R" && mkdir -p runs/"$R" && cat .carry/"$R".tgz.* | tar xz -C runs/"$R"
-[ -f "$F/policy_$R.tgz" ] && tar xzf "$F/policy_$R.tgz" -C runs/"$R"   # sent apart
-cp runs/"$R"/policy/policy.* training/"$R"/policy/ && chmod u+w training/"$R"/policy/policy.*
+rm -rf runs/"$R" && mkdir -p runs && mv /tmp/collect_"$R" runs/"$R"
+if [ -f "$F/policy_$R.tgz" ]; then  # sent apart
+  tar xzf "$F/policy_$R.tgz" -C runs/"$R"
+  cp runs/"$R"/policy/policy.* training/"$R"/policy/ && chmod u+w training/"$R"/policy/policy.*
+else
+  echo "no $F/policy_$R.tgz (the call was killed before its export): training/$R/policy kept" >&2
+fi
+if [ -f "$F/chunks_$R.jsonl" ]; then src="$F/chunks_$R.jsonl"
+elif [ -f runs/"$R"/chunk_partial.json ]; then
+  src=/tmp/collect_"$R"_partial.jsonl
+  python3 -c 'import json,sys; r=json.load(open(sys.argv[1])); r["killed"]=True; print(json.dumps(r, sort_keys=True))' \
+    runs/"$R"/chunk_partial.json > "$src"
+  echo "the chunk was killed: its line is the one as of its last checkpoint" >&2
+else
+  echo "no chunk line came back (chunks_$R.jsonl, chunk_partial.json)" >&2; src=/dev/null
+fi
 touch training/"$R"/log.jsonl
-python3 - "$F/chunks_$R.jsonl" "training/$R/log.jsonl" <<'PY'
+python3 - "$src" "training/$R/log.jsonl" <<'PY'
 import json, sys
 src, dst = sys.argv[1:]
 key = lambda l: (json.loads(l)["date"], json.loads(l)["start_step"])

@@ -33,14 +33,52 @@ elif [ -n "${INIT_FROM:-}" ]; then  # warm start a new run from another run (sta
   fi
   INIT_ARGS=(--config.train.init_from="runs/$INIT_FROM")
 fi
+# While it trains, each new complete checkpoint (its shc_files.json manifest written) is
+# packed and sent to $OUT as $NAME.tgz.* (with config, TensorBoard and chunk_partial.json,
+# the chunk's line as of that checkpoint), and the JAX cache after the first one: a call
+# killed at its time limit before the pack below still returns a resumable run
+# (bench/collect_chunk.sh takes its chunk line from chunk_partial.json).
+mirror_pack() {  # $1: checkpoint step; stages in /tmp, then moves the parts into $OUT
+  local st=/tmp/mirror_$NAME f keep
+  rm -rf "$st" && mkdir -p "$st/run/checkpoints" "$st/parts" || return 1
+  for f in config.json chunks.jsonl chunk_partial.json tb; do  # small or appended: copies
+    if [ -e "$RUN/$f" ]; then cp -a "$RUN/$f" "$st/run/" || return 1; fi
+  done
+  cp -al "$RUN/checkpoints/$1" "$st/run/checkpoints/" || return 1  # written once: links
+  [ -f "$st/run/checkpoints/$1/shc_files.json" ] || return 1
+  tar czf - -C "$st/run" . | split -b 15m - "$st/parts/$NAME.tgz." || return 1
+  keep=$(ls "$st/parts")
+  for f in "$OUT/$NAME".tgz.*; do  # parts of an earlier, bigger pack
+    [ -e "$f" ] && ! grep -qxF "$(basename "$f")" <<<"$keep" && rm -f "$f"
+  done
+  mv -f "$st"/parts/* "$OUT/" && rm -rf "$st"
+}
+mirror_loop() {
+  local last s cache_sent=""
+  last=$(ls "$RUN/checkpoints" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1)
+  while [ ! -e /tmp/mirror_stop ]; do
+    sleep 10
+    s=$(ls "$RUN/checkpoints" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1)
+    if [ -n "$s" ] && [ "$s" != "$last" ] && [ -f "$RUN/checkpoints/$s/shc_files.json" ] \
+        && mirror_pack "$s"; then
+      last=$s && echo "[mirror] checkpoint $s packed into \$OUT"
+      [ -z "$cache_sent" ] && jaxcache_save >/dev/null && cache_sent=1
+    fi
+  done
+}
+rm -f /tmp/mirror_stop
+mirror_loop &
+MIRROR_PID=$!
 timeout -s TERM -k 90 "$SECS" python3 -m shc.train --config "configs/g1.py:$VARIANT" \
   --workdir "$RUN" --config.train.checkpoint_every_minutes=2 \
   --config.train.checkpoint_env_state=False --config.train.keep_checkpoints=1 \
   --config.train.export_critics=True \
   --config.train.num_train_steps=100000 --config.train.log_every=5 ${INIT_ARGS[@]+"${INIT_ARGS[@]}"} "$@" 2>&1 \
   | grep -v -i warp | tee -a "$OUT/train_$NAME.log"
+touch /tmp/mirror_stop && wait "$MIRROR_PID"  # the loop ends after its current pack
 # the run folder without its export (committed in training/$NAME/policy, 6.6 MB) keeps
 # .device + .carry (run parts + JAX cache) under the 64 MiB carry; the export comes back apart
+rm -f "$OUT/$NAME".tgz.*
 tar czf - -C "$RUN" --exclude=./policy . | split -b 15m - "$OUT/$NAME.tgz."
 [ -d "$RUN/policy" ] && tar czf "$OUT/policy_$NAME.tgz" -C "$RUN" policy
 [ -f "$RUN/chunks.jsonl" ] && cp "$RUN/chunks.jsonl" "$OUT/chunks_$NAME.jsonl"

@@ -16,7 +16,11 @@
   the envs are reset on resume (deterministically, from the stored rng).
   ``train.num_train_steps`` may be raised on resume to train longer.
 * Checkpoints every ``train.checkpoint_every_minutes`` and at the end; SIGTERM /
-  SIGINT finish the current step, write a checkpoint and exit.
+  SIGINT finish the current step, write a checkpoint and exit. Each launch appends
+  one line to ``chunks.jsonl`` at its end; after every checkpoint the line as of that
+  checkpoint waits in ``chunk_partial.json``, so a launch killed outright (SIGKILL, a
+  lost machine) has its line appended, ``killed: true``, by the next launch, which
+  resumes from that checkpoint (:func:`close_killed_chunk`).
 * ``train.eval_hook = "module:factory"``: ``factory(env, cfg, learner)`` returns
   ``hook(state, step) -> dict[str, float]``, called every ``train.eval_every`` steps
   (results go to TensorBoard under ``eval/``). Empty: no evaluation.
@@ -146,6 +150,47 @@ def append_chunk_record(path: str, record: dict) -> None:
         os.fsync(f.fileno())
 
 
+CHUNK_PARTIAL = "chunk_partial.json"  # this chunk's line as of its last checkpoint
+
+
+def close_killed_chunk(workdir: str, resumed_step: int | None, log=print) -> dict | None:
+    """Append the line of a chunk that was killed before its end to ``chunks.jsonl``.
+
+    :func:`train` writes its chunk's line, as of the checkpoint just saved, to
+    ``<workdir>/chunk_partial.json`` after every save and removes it at the end. A chunk
+    killed in between (a device call's time limit, SIGKILL, a lost machine) leaves it
+    behind; the next launch resumes from that checkpoint and appends the line here,
+    marked ``killed: true``, so the log keeps one line per chunk with contiguous steps.
+    ``end_step`` is set to the checkpoint resumed from (``resumed_step``) if the two
+    differ (a kill between the save and the line), with a ``note`` saying so."""
+    path = os.path.join(workdir, CHUNK_PARTIAL)
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        rec = json.load(f)
+    os.remove(path)
+    if resumed_step is None:
+        log(f"{path}: a killed chunk's line without any checkpoint to resume; dropped")
+        return None
+    rec["killed"] = True
+    if rec.get("end_step") != resumed_step:
+        rec["note"] = (f"killed between a checkpoint and its chunk line: end_step corrected "
+                       f"from {rec.get('end_step')} to the checkpoint resumed from")
+        rec["end_step"] = int(resumed_step)
+        rec["end_env_steps"] = int(resumed_step) * int(rec["num_envs"]) * int(rec["unroll_length"])
+    log_path = os.path.join(workdir, "chunks.jsonl")
+    have = set()
+    if os.path.exists(log_path):
+        with open(log_path) as f:
+            have = {(r.get("date"), r.get("start_step"))
+                    for r in (json.loads(x) for x in f if x.strip())}
+    if (rec.get("date"), rec.get("start_step")) not in have:
+        append_chunk_record(log_path, rec)
+        log(f"the previous chunk (steps {rec['start_step']} -> {rec['end_step']}) was killed "
+            "before its end: its line, as of that checkpoint, appended to chunks.jsonl")
+    return rec
+
+
 class _StopFlag:
     """SIGTERM / SIGINT handler: ask the loop to checkpoint and stop."""
 
@@ -229,6 +274,8 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
                    if report["fresh"] else ""))
 
     if main_proc:
+        close_killed_chunk(workdir, ckpt.latest_step(), log)
+    if main_proc:
         from tensorboardX import SummaryWriter
 
         writer = SummaryWriter(os.path.join(workdir, "tb"))
@@ -246,6 +293,38 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
     win_t, win_step = time.time(), step
     t_start = time.time()
     first_step_s, sps_windows, last_m = None, [], {}
+    partial_path = os.path.join(workdir, CHUNK_PARTIAL)
+
+    def chunk(end_step: int, *, stopped_by_signal: bool, killed: bool) -> dict:
+        """This chunk's line of ``chunks.jsonl`` as of ``end_step``."""
+        mem = peak_memory_gib()
+        rec = {"date": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(t_start)),
+               "variant": cfg.get("variant", ""), "commit": commit_id(),
+               "device": f"{D} x {jax.devices()[0].device_kind}", "jax": jax.__version__,
+               "num_envs": B, "unroll_length": T,
+               "start_step": start_step, "end_step": end_step,
+               "start_env_steps": start_step * B * T, "end_env_steps": end_step * B * T,
+               "wall_s": round(time.time() - t_start, 1),
+               "first_step_s": None if first_step_s is None else round(first_step_s, 1),
+               # median of the logged windows (the first starts after compilation)
+               "env_steps_per_s": (round(sorted(sps_windows)[len(sps_windows) // 2])
+                                   if sps_windows else None),
+               "peak_mem_gib": None if mem is None else round(mem, 2),
+               "stopped_by_signal": stopped_by_signal, "killed": killed,
+               "init_from": init_from}
+        for k in CHUNK_METRICS + tuple(f"rollout/cost/{n}" for n in learner.cost_names):
+            v = last_m.get(k)
+            rec[k] = round(v, 5) if v is not None and math.isfinite(v) else None
+        return rec
+
+    def save(at: int) -> None:
+        """Checkpoint, then this chunk's line as of it (kept if the chunk is killed)."""
+        ckpt.save(at, state, cfg, learner.spec)
+        if main_proc:
+            ckpt_lib._atomic_write(partial_path, json.dumps(
+                chunk(at, stopped_by_signal=False, killed=True), sort_keys=True).encode())
+        log(f"checkpoint at step {at}")
+
     with _StopFlag() as stop:
         stopped = False
         while step < total and not stopped:
@@ -289,40 +368,24 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
             stopped, save_now = parallel.any_process(stop.signum is not None,
                                                      time.time() - last_ckpt_t >= ckpt_every_s)
             if save_now and not stopped:
-                ckpt.save(step, state, cfg, learner.spec)
+                save(step)
                 last_ckpt_t, last_saved = time.time(), step
-                log(f"checkpoint at step {step}")
         if stopped:
             why = (f"signal {stop.signum}" if stop.signum is not None
                    else "a signal on another process")
             log(f"received {why}: writing a checkpoint and stopping")
         if last_saved != step:
-            ckpt.save(step, state, cfg, learner.spec)
-            log(f"checkpoint at step {step}")
+            save(step)
     if bool(t.get("export_policy", True)) and main_proc:
         ckpt_lib.export_policy(os.path.join(workdir, "policy"), state.params, state.normalizer,
                                cfg, learner.spec, critics=bool(t.get("export_critics", False)),
                                step=step)
     writer.close()
     if main_proc and step > start_step:
-        mem = peak_memory_gib()
-        rec = {"date": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(t_start)),
-               "variant": cfg.get("variant", ""), "commit": commit_id(),
-               "device": f"{D} x {jax.devices()[0].device_kind}", "jax": jax.__version__,
-               "num_envs": B, "unroll_length": T,
-               "start_step": start_step, "end_step": step,
-               "start_env_steps": start_step * B * T, "end_env_steps": step * B * T,
-               "wall_s": round(time.time() - t_start, 1),
-               "first_step_s": None if first_step_s is None else round(first_step_s, 1),
-               # median of the logged windows (the first starts after compilation)
-               "env_steps_per_s": (round(sorted(sps_windows)[len(sps_windows) // 2])
-                                   if sps_windows else None),
-               "peak_mem_gib": None if mem is None else round(mem, 2),
-               "stopped_by_signal": bool(stopped), "init_from": init_from}
-        for k in CHUNK_METRICS + tuple(f"rollout/cost/{n}" for n in learner.cost_names):
-            v = last_m.get(k)
-            rec[k] = round(v, 5) if v is not None and math.isfinite(v) else None
-        append_chunk_record(os.path.join(workdir, "chunks.jsonl"), rec)
+        append_chunk_record(os.path.join(workdir, "chunks.jsonl"),
+                            chunk(step, stopped_by_signal=bool(stopped), killed=False))
+    if main_proc and os.path.exists(partial_path):
+        os.remove(partial_path)
     return state
 
 

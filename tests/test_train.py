@@ -543,11 +543,49 @@ def test_cli_runs_checkpoints_and_resumes(tmp_path):
     assert chunks[0]["end_step"] == 2 and chunks[1]["end_step"] == max(steps)
     assert chunks[1]["stopped_by_signal"] and not chunks[0]["stopped_by_signal"]
     assert chunks[1]["end_env_steps"] == max(steps) * 8 * 8
+    assert not os.path.exists(os.path.join(wd, "chunk_partial.json"))
     for c in chunks:
         assert c["variant"] == "toy" and c["wall_s"] > 0 and "rollout/reward" in c
         assert "rollout/cost/hazard" in c and "curriculum/level_mean" in c
+        assert c["killed"] is False
     policy, params, carry = load_policy(wd)
     assert callable(policy) and "gru" in carry
+
+    # a chunk killed outright (SIGKILL: no handler, no final checkpoint or line) after a
+    # checkpoint of every step: the next launch resumes from its last checkpoint and
+    # appends its line as of that checkpoint, marked killed
+    s4 = max(steps)
+    p = subprocess.Popen(_cli(wd, "--config.train.num_train_steps=100000",
+                              "--config.train.checkpoint_every_minutes=0"),
+                         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                         text=True)
+    lines = []
+    try:
+        while time.time() < deadline + 300:
+            line = p.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            if line.startswith(f"checkpoint at step {s4 + 2}"):
+                p.send_signal(signal.SIGKILL)
+                break
+        p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == -signal.SIGKILL, "".join(lines)
+    assert os.path.exists(os.path.join(wd, "chunk_partial.json"))
+    r = subprocess.run(_cli(wd, f"--config.train.num_train_steps={s4 + 3}"), cwd=REPO, env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert f"resumed from step {s4 + 2}" in r.stdout and "was killed" in r.stdout, r.stdout
+    with open(os.path.join(wd, "chunks.jsonl")) as f:
+        chunks = [json.loads(x) for x in f]
+    assert [(c["start_step"], c["end_step"]) for c in chunks] == \
+        [(0, 2), (2, s4), (s4, s4 + 2), (s4 + 2, s4 + 3)], chunks
+    assert [c["killed"] for c in chunks] == [False, False, True, False]
+    assert chunks[2]["end_env_steps"] == (s4 + 2) * 8 * 8 and "note" not in chunks[2]
+    assert not os.path.exists(os.path.join(wd, "chunk_partial.json"))
 
 
 def test_commit_id_flags_a_tree_that_differs_from_its_commit(tmp_path, monkeypatch):
