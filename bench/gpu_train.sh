@@ -5,6 +5,8 @@
 # the run folder back as $OUT/$NAME.tgz.aa, .ab, ... (15 MiB parts; its policy export
 # apart, as $OUT/policy_$NAME.tgz), its chunk log
 # ($OUT/chunks_$NAME.jsonl: append it to training/$NAME/log.jsonl) and the JAX cache.
+# Each checkpoint written while it trains is packed into $OUT as well (mirror_loop), so
+# a call killed at the device's time limit still returns the run as of its last one.
 # Usage on the device: source .device/prelude.sh && NAME=p3o_cbf SECS=480 bash bench/gpu_train.sh [overrides]
 # VARIANT (default NAME) picks configs/g1.py:VARIANT; INIT_FROM=<run> warm-starts a new run
 # from runs/<run> (unpacked from .carry/<run>.tgz.* on a fresh machine; used only when
