@@ -40,13 +40,14 @@ fi
 # the chunk's line as of that checkpoint), and the JAX cache after the first one: a call
 # killed at its time limit before the pack below still returns a resumable run
 # (bench/collect_chunk.sh takes its chunk line from chunk_partial.json).
-mirror_pack() {  # $1: checkpoint step; stages in /tmp, then moves the parts into $OUT
-  local st=/tmp/mirror_$NAME f keep
+mirror_pack() {  # $1: checkpoint step; stages beside $RUN, then moves the parts into $OUT
+  local st=runs/.mirror_$NAME f keep
   rm -rf "$st" && mkdir -p "$st/run/checkpoints" "$st/parts" || return 1
   for f in config.json chunks.jsonl chunk_partial.json tb; do  # small or appended: copies
     if [ -e "$RUN/$f" ]; then cp -a "$RUN/$f" "$st/run/" || return 1; fi
   done
-  cp -al "$RUN/checkpoints/$1" "$st/run/checkpoints/" || return 1  # written once: links
+  cp -al "$RUN/checkpoints/$1" "$st/run/checkpoints/" 2>/dev/null \
+    || cp -a "$RUN/checkpoints/$1" "$st/run/checkpoints/" || return 1  # written once: links
   [ -f "$st/run/checkpoints/$1/shc_files.json" ] || return 1
   tar czf - -C "$st/run" . | split -b 15m - "$st/parts/$NAME.tgz." || return 1
   keep=$(ls "$st/parts")
