@@ -630,8 +630,17 @@ def _val(d, fmt="{:.2f}"):
     return "n/a" if d is None or d.get("mean") is None else fmt.format(d["mean"])
 
 
+# What the paper reports (its Table II: success over 30 trials per scenario; Table III:
+# seconds in unsafe / uncomfortable space on the 6 m course, 10 runs), printed beside ours.
+PAPER_METHODS = ("PPO-RewardShaping", "P3O", "P3O-CBF")
+PAPER_SUCCESS = {"suspended": (0.20, 0.90, 0.83), "narrow": (0.0, 0.33, 0.60),
+                 "cluttered": (0.93, 1.0, 1.0), "dynamic": (0.56, 0.70, 0.86)}
+PAPER_ABLATION_S = {"PPO-RewardShaping": (1.7, 3.4), "P3O": (1.2, 3.1), "P3O-CBF": (0.8, 2.2)}
+
+
 def markdown_tables(out: dict) -> str:
-    """The paper's tables (success rates; ablation unsafe / uncomfortable times) plus a
+    """The paper's tables (success rates; ablation unsafe / uncomfortable times), with
+    the paper's own numbers beside ours (columns / rows marked "paper"), plus a
     details table."""
     res, pols = out["results"], list(out["results"])
     scs = out["settings"]["scenarios"]
@@ -639,23 +648,28 @@ def markdown_tables(out: dict) -> str:
     main = [s for s in scs if s != "ablation"]
     if main:
         n = out["settings"]["trials"]
-        lines += [f"### Success rates (%) across evaluation scenarios ({n} trials each)", "",
-                  "| Scenario | " + " | ".join(pols) + " |",
-                  "|---|" + "---|" * len(pols)]
+        paper = [f"paper: {m}" for m in PAPER_METHODS]
+        lines += [f"### Success rates (%) across evaluation scenarios ({n} trials each; "
+                  "the paper: 30)", "",
+                  "| Scenario | " + " | ".join(pols + paper) + " |",
+                  "|---|" + "---|" * (len(pols) + len(paper))]
         for s in main:
             lines.append(f"| {scen.SCENARIO_TITLES[s]} | " + " | ".join(
-                _pct(res[p][s]["summary"]["success_rate"]) for p in pols) + " |")
+                [_pct(res[p][s]["summary"]["success_rate"]) for p in pols]
+                + [_pct(x) for x in PAPER_SUCCESS[s]]) + " |")
         lines.append("")
     if "ablation" in scs:
         n = out["settings"]["ablation_runs"]
         lines += [f"### Safety and comfort violation times on the ablation course "
-                  f"({n} runs, mean ± std per run)", "",
+                  f"({n} runs, mean ± std per run; the paper: 10 runs, means)", "",
                   "| Policy | Time in Unsafe Space (D_obs < 0.6 m) | Time in Uncomfortable "
                   "Space (0.6 <= D_obs < 1.2 m) | Success |", "|---|---|---|---|"]
         for p in pols:
             sm = res[p]["ablation"]["summary"]
             lines.append(f"| {p} | {_sec(sm['time_unsafe'])} | {_sec(sm['time_uncomfortable'])}"
                          f" | {_pct(sm['success_rate'])} |")
+        for m, (unsafe, uncomf) in PAPER_ABLATION_S.items():
+            lines.append(f"| paper: {m} | {unsafe:.1f} s | {uncomf:.1f} s | n/a |")
         lines.append("")
     joy = [p for p in pols if "joystick" in res[p]]
     if joy:

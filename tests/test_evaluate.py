@@ -433,6 +433,30 @@ def test_gait_table_lists_the_commands_of_the_falls():
     assert "steady: commands" not in md  # no fall, no line
 
 
+def test_tables_put_the_papers_numbers_beside_ours():
+    # Two made-up trials per scenario: our column shows their success rate; the paper's
+    # Table II / III numbers follow as "paper: <method>" columns and rows.
+    def m(success, unsafe):
+        ms = {k: np.zeros(2) for k in metrics.METRIC_NAMES}
+        ms["success"], ms["time_unsafe"] = np.array(success, float), np.array(unsafe, float)
+        return evaluate.summarize(ms)
+
+    scs = ["suspended", "narrow", "cluttered", "dynamic", "ablation"]
+    out = {"settings": {"scenarios": scs, "trials": 2, "ablation_runs": 2},
+           "results": {"ours": {s: {"summary": m([1, 0], [0.5, 1.5])} for s in scs}}}
+    md = evaluate.markdown_tables(out)
+    assert ("| Scenario | ours | paper: PPO-RewardShaping | paper: P3O | paper: P3O-CBF |"
+            in md)
+    assert "| (a) Suspended Obstacle | 50% | 20% | 90% | 83% |" in md
+    assert "| (b) Narrow Passage | 50% | 0% | 33% | 60% |" in md
+    assert "| (c) Cluttered Static Course | 50% | 93% | 100% | 100% |" in md
+    assert "| (d) Dynamic Agents | 50% | 56% | 70% | 86% |" in md
+    assert "| ours | 1.00 ± 0.50 s | 0.00 ± 0.00 s | 50% |" in md
+    assert "| paper: PPO-RewardShaping | 1.7 s | 3.4 s | n/a |" in md
+    assert "| paper: P3O | 1.2 s | 3.1 s | n/a |" in md
+    assert "| paper: P3O-CBF | 0.8 s | 2.2 s | n/a |" in md
+
+
 def test_joystick_arguments_fail_clearly():
     with pytest.raises(ValueError, match="nothing to evaluate: no scenario and no joystick"):
         evaluate.evaluate([_zero_policy()], [])
