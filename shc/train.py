@@ -275,7 +275,6 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
 
     if main_proc:
         close_killed_chunk(workdir, ckpt.latest_step(), log)
-    if main_proc:
         from tensorboardX import SummaryWriter
 
         writer = SummaryWriter(os.path.join(workdir, "tb"))
@@ -294,12 +293,13 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
     t_start = time.time()
     first_step_s, sps_windows, last_m = None, [], {}
     partial_path = os.path.join(workdir, CHUNK_PARTIAL)
+    commit = commit_id() if main_proc else ""
 
     def chunk(end_step: int, *, stopped_by_signal: bool, killed: bool) -> dict:
         """This chunk's line of ``chunks.jsonl`` as of ``end_step``."""
         mem = peak_memory_gib()
         rec = {"date": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(t_start)),
-               "variant": cfg.get("variant", ""), "commit": commit_id(),
+               "variant": cfg.get("variant", ""), "commit": commit,
                "device": f"{D} x {jax.devices()[0].device_kind}", "jax": jax.__version__,
                "num_envs": B, "unroll_length": T,
                "start_step": start_step, "end_step": end_step,

@@ -611,3 +611,26 @@ def test_commit_id_flags_a_tree_that_differs_from_its_commit(tmp_path, monkeypat
     assert commit_id(str(tmp_path)) == sha
     monkeypatch.setenv("SHC_COMMIT", "abc1234")
     assert commit_id(str(tmp_path)) == "abc1234"
+
+
+def test_close_killed_chunk_corrects_or_drops_a_stale_line(tmp_path):
+    """The line a killed chunk left is appended once, its end moved to the checkpoint the
+    next launch resumed from when the two differ; without a checkpoint it is dropped."""
+    from shc.train import CHUNK_PARTIAL, close_killed_chunk
+
+    rec = {"date": "2026-12-17 01:00:00", "start_step": 3, "end_step": 5, "num_envs": 8,
+           "unroll_length": 4, "end_env_steps": 160, "killed": True}
+    partial, log = tmp_path / CHUNK_PARTIAL, tmp_path / "chunks.jsonl"
+    partial.write_text(json.dumps(rec))
+    got = close_killed_chunk(str(tmp_path), 6, log=lambda s: None)
+    assert got["end_step"] == 6 and got["end_env_steps"] == 6 * 8 * 4 and "note" in got
+    assert not partial.exists()
+    assert [json.loads(x)["end_step"] for x in log.read_text().splitlines()] == [6]
+    partial.write_text(json.dumps(rec))  # the same chunk's line again: not appended twice
+    close_killed_chunk(str(tmp_path), 5, log=lambda s: None)
+    assert len(log.read_text().splitlines()) == 1
+    partial.write_text(json.dumps(rec))
+    msgs = []
+    assert close_killed_chunk(str(tmp_path), None, log=msgs.append) is None
+    assert not partial.exists() and "dropped" in msgs[0]
+    assert close_killed_chunk(str(tmp_path), 5, log=msgs.append) is None  # no file: no-op
