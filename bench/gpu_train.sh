@@ -40,8 +40,16 @@ fi
 # the chunk's line as of that checkpoint), and the JAX cache after the first one: a call
 # killed at its time limit before the pack below still returns a resumable run
 # (bench/collect_chunk.sh takes its chunk line from chunk_partial.json).
+send_parts() {  # $1: a folder of $NAME.tgz.* parts; they replace those in $OUT
+  local keep f
+  keep=$(ls "$1")
+  for f in "$OUT/$NAME".tgz.*; do  # parts of an earlier, bigger pack
+    [ -e "$f" ] && ! grep -qxF "$(basename "$f")" <<<"$keep" && rm -f "$f"
+  done
+  mv -f "$1"/* "$OUT/"
+}
 mirror_pack() {  # $1: checkpoint step; stages beside $RUN, then moves the parts into $OUT
-  local st=runs/.mirror_$NAME f keep
+  local st=runs/.mirror_$NAME f
   rm -rf "$st" && mkdir -p "$st/run/checkpoints" "$st/parts" || return 1
   for f in config.json chunks.jsonl chunk_partial.json tb; do  # small or appended: copies
     if [ -e "$RUN/$f" ]; then cp -a "$RUN/$f" "$st/run/" || return 1; fi
@@ -50,11 +58,7 @@ mirror_pack() {  # $1: checkpoint step; stages beside $RUN, then moves the parts
     || cp -a "$RUN/checkpoints/$1" "$st/run/checkpoints/" || return 1  # written once: links
   [ -f "$st/run/checkpoints/$1/shc_files.json" ] || return 1
   tar czf - -C "$st/run" . | split -b 15m - "$st/parts/$NAME.tgz." || return 1
-  keep=$(ls "$st/parts")
-  for f in "$OUT/$NAME".tgz.*; do  # parts of an earlier, bigger pack
-    [ -e "$f" ] && ! grep -qxF "$(basename "$f")" <<<"$keep" && rm -f "$f"
-  done
-  mv -f "$st"/parts/* "$OUT/" && rm -rf "$st"
+  send_parts "$st/parts" && rm -rf "$st"
 }
 mirror_loop() {
   local last s cache_sent=""
@@ -81,8 +85,9 @@ timeout -s TERM -k 90 "$SECS" python3 -m shc.train --config "configs/g1.py:$VARI
 touch /tmp/mirror_stop && wait "$MIRROR_PID"  # the loop ends after its current pack
 # the run folder without its export (committed in training/$NAME/policy, 6.6 MB) keeps
 # .device + .carry (run parts + JAX cache) under the 64 MiB carry; the export comes back apart
-rm -f "$OUT/$NAME".tgz.*
-tar czf - -C "$RUN" --exclude=./policy . | split -b 15m - "$OUT/$NAME.tgz."
+rm -rf "runs/.pack_$NAME" && mkdir -p "runs/.pack_$NAME"  # staged: the mirror's parts
+tar czf - -C "$RUN" --exclude=./policy . | split -b 15m - "runs/.pack_$NAME/$NAME.tgz." \
+  && send_parts "runs/.pack_$NAME" && rm -rf "runs/.pack_$NAME"  # the mirror's stay till then
 [ -d "$RUN/policy" ] && tar czf "$OUT/policy_$NAME.tgz" -C "$RUN" policy
 [ -f "$RUN/chunks.jsonl" ] && cp "$RUN/chunks.jsonl" "$OUT/chunks_$NAME.jsonl"
 jaxcache_save
