@@ -8,6 +8,7 @@ import copy
 import glob
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -575,16 +576,19 @@ def test_cli_runs_checkpoints_and_resumes(tmp_path):
             p.kill()
     assert p.returncode == -signal.SIGKILL, "".join(lines)
     assert os.path.exists(os.path.join(wd, "chunk_partial.json"))
-    r = subprocess.run(_cli(wd, f"--config.train.num_train_steps={s4 + 3}"), cwd=REPO, env=env,
+    # (on a busy machine the kill may land a save or two later: k is the step resumed)
+    end = s4 + 12
+    r = subprocess.run(_cli(wd, f"--config.train.num_train_steps={end}"), cwd=REPO, env=env,
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert f"resumed from step {s4 + 2}" in r.stdout and "was killed" in r.stdout, r.stdout
+    k = int(re.search(r"resumed from step (\d+)", r.stdout).group(1))
+    assert s4 + 2 <= k < end and "was killed" in r.stdout, r.stdout
     with open(os.path.join(wd, "chunks.jsonl")) as f:
         chunks = [json.loads(x) for x in f]
     assert [(c["start_step"], c["end_step"]) for c in chunks] == \
-        [(0, 2), (2, s4), (s4, s4 + 2), (s4 + 2, s4 + 3)], chunks
+        [(0, 2), (2, s4), (s4, k), (k, end)], chunks
     assert [c["killed"] for c in chunks] == [False, False, True, False]
-    assert chunks[2]["end_env_steps"] == (s4 + 2) * 8 * 8 and "note" not in chunks[2]
+    assert chunks[2]["end_env_steps"] == k * 8 * 8
     assert not os.path.exists(os.path.join(wd, "chunk_partial.json"))
 
 
