@@ -8,8 +8,8 @@
 #   bench/results/<date>_<card>_train_<run>_chunk<N>.log   the raw log (committed)
 # A call killed at its time limit sends back only what gpu_train.sh's mirror had packed:
 # the run as of its last checkpoint, no export, no chunks_<run>.jsonl. Then the chunk's
-# line comes from the run's chunk_partial.json (marked killed; shc.train appends the same
-# line to the run's own chunks.jsonl when it resumes) and training/<run>/policy stays.
+# line comes from the run's chunk_partial.json (shc.train.close_killed_chunk, as on the
+# next launch) and training/<run>/policy stays.
 set -euo pipefail
 F=$1; R=$2; CARD=${3:-gpu}
 ls "$F/$R".tgz.* >/dev/null 2>&1 || { echo "no $F/$R.tgz.*: the call sent back no checkpoint" >&2; exit 1; }
@@ -25,15 +25,13 @@ if [ -f "$F/policy_$R.tgz" ]; then  # sent apart
 else
   echo "no $F/policy_$R.tgz (the call was killed before its export): training/$R/policy kept" >&2
 fi
-if [ -f "$F/chunks_$R.jsonl" ]; then src="$F/chunks_$R.jsonl"
-elif [ -f runs/"$R"/chunk_partial.json ]; then
-  src=/tmp/collect_"$R"_partial.jsonl
-  python3 -c 'import json,sys; r=json.load(open(sys.argv[1])); r["killed"]=True; print(json.dumps(r, sort_keys=True))' \
-    runs/"$R"/chunk_partial.json > "$src"
-  echo "the chunk was killed: its line is the one as of its last checkpoint" >&2
-else
-  echo "no chunk line came back (chunks_$R.jsonl, chunk_partial.json)" >&2; src=/dev/null
-fi
+# a killed chunk's line (chunk_partial.json) goes into the run's chunks.jsonl exactly as the
+# next launch of shc.train would put it there; the run's chunks.jsonl then holds every line
+k=$(ls runs/"$R"/checkpoints | grep -E '^[0-9]+$' | sort -n | tail -1)
+PYTHONPATH=. python3 -c 'import sys; from shc.train import close_killed_chunk as c; c(sys.argv[1], int(sys.argv[2]))' \
+  runs/"$R" "$k"
+src=runs/"$R"/chunks.jsonl
+[ -f "$src" ] || { echo "no chunk line came back (chunks.jsonl, chunk_partial.json)" >&2; src=/dev/null; }
 touch training/"$R"/log.jsonl
 python3 - "$src" "training/$R/log.jsonl" <<'PY'
 import json, sys

@@ -499,6 +499,28 @@ def _cli(workdir, *extra):
             "--config.train.log_every=1", *extra]
 
 
+def _signal_after(cmd, env, prefix, sig, timeout=300):
+    """Run ``cmd``, send ``sig`` once a line of its output starts with ``prefix``, wait for
+    it to exit; returns (return code, output)."""
+    p = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True)
+    lines, deadline = [], time.time() + timeout
+    try:
+        while time.time() < deadline:
+            line = p.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            if line.startswith(prefix):
+                p.send_signal(sig)
+                break
+        rest, _ = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    return p.returncode, "".join(lines) + rest
+
+
 def test_cli_runs_checkpoints_and_resumes(tmp_path):
     wd = str(tmp_path / "run")
     env = dict(os.environ, JAX_PLATFORMS="cpu",
@@ -514,25 +536,9 @@ def test_cli_runs_checkpoints_and_resumes(tmp_path):
     assert os.path.exists(os.path.join(wd, "policy", "policy.msgpack"))
 
     # resume with a longer budget, then stop it with SIGTERM: it must checkpoint and exit
-    p = subprocess.Popen(_cli(wd, "--config.train.num_train_steps=100000"), cwd=REPO, env=env,
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    lines = []
-    deadline = time.time() + 300
-    try:
-        while time.time() < deadline:
-            line = p.stdout.readline()
-            if not line:
-                break
-            lines.append(line)
-            if line.startswith("step 4/"):
-                p.send_signal(signal.SIGTERM)
-                break
-        rest, _ = p.communicate(timeout=120)
-    finally:
-        if p.poll() is None:
-            p.kill()
-    out = "".join(lines) + rest
-    assert p.returncode == 0, out
+    rc, out = _signal_after(_cli(wd, "--config.train.num_train_steps=100000"), env,
+                            "step 4/", signal.SIGTERM)
+    assert rc == 0, out
     assert "resumed from step 2" in out, out
     assert "received signal" in out, out
     steps = [int(n) for n in os.listdir(os.path.join(wd, "checkpoints")) if n.isdigit()]
@@ -556,25 +562,10 @@ def test_cli_runs_checkpoints_and_resumes(tmp_path):
     # checkpoint of every step: the next launch resumes from its last checkpoint and
     # appends its line as of that checkpoint, marked killed
     s4 = max(steps)
-    p = subprocess.Popen(_cli(wd, "--config.train.num_train_steps=100000",
-                              "--config.train.checkpoint_every_minutes=0"),
-                         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                         text=True)
-    lines = []
-    try:
-        while time.time() < deadline + 300:
-            line = p.stdout.readline()
-            if not line:
-                break
-            lines.append(line)
-            if line.startswith(f"checkpoint at step {s4 + 2}"):
-                p.send_signal(signal.SIGKILL)
-                break
-        p.communicate(timeout=60)
-    finally:
-        if p.poll() is None:
-            p.kill()
-    assert p.returncode == -signal.SIGKILL, "".join(lines)
+    rc, out = _signal_after(_cli(wd, "--config.train.num_train_steps=100000",
+                                 "--config.train.checkpoint_every_minutes=0"), env,
+                            f"checkpoint at step {s4 + 2}", signal.SIGKILL)
+    assert rc == -signal.SIGKILL, out
     assert os.path.exists(os.path.join(wd, "chunk_partial.json"))
     # (on a busy machine the kill may land a save or two later: k is the step resumed)
     end = s4 + 12
