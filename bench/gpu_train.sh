@@ -60,12 +60,13 @@ mirror_pack() {  # $1: checkpoint step; stages beside $RUN, then moves the parts
   tar czf - -C "$st/run" . | split -b 15m - "$st/parts/$NAME.tgz." || return 1
   send_parts "$st/parts" && rm -rf "$st"
 }
+latest_checkpoint() { ls "$RUN/checkpoints" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1; }
 mirror_loop() {
   local last s cache_sent=""
-  last=$(ls "$RUN/checkpoints" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1)
+  last=$(latest_checkpoint)
   while [ ! -e /tmp/mirror_stop ]; do
     sleep 10
-    s=$(ls "$RUN/checkpoints" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1)
+    s=$(latest_checkpoint)
     if [ -n "$s" ] && [ "$s" != "$last" ] && [ -f "$RUN/checkpoints/$s/shc_files.json" ] \
         && mirror_pack "$s"; then
       last=$s && echo "[mirror] checkpoint $s packed into \$OUT"
