@@ -147,12 +147,21 @@ def bench_env(env, n, steps, repeats, name):
 
 
 def _g1_train_config(variant, n, rays):
+    """configs/g1.py:``variant`` at ``n`` envs on one device with ``rays`` LiDAR rays
+    (0: LiDAR off). The env is the config's own (``env.kind``: the G1, or the toy env,
+    whose fake point cloud is not ray-cast: ``rays`` must then be 0, and it is off)."""
     from configs import g1 as g1_configs
     cfg = g1_configs.get_config(variant)
+    toy = cfg.env.get("kind", "g1") == "toy"
+    if rays and toy:
+        raise ValueError(f"config variant {variant!r} (the toy env) has no ray-cast LiDAR: "
+                         "use --train-rays 0")
     with cfg.unlocked():
         cfg.train.num_envs = n
         cfg.train.num_devices = 1  # rows are per device (BENCHMARKS.md), even on multi-GPU hosts
-        if rays:  # keep the config's grouping (n_rays / obs_points rays per point)
+        if toy:
+            cfg.env.lidar = False
+        elif rays:  # keep the config's grouping (n_rays / obs_points rays per point)
             lc = cfg.env.lidar
             group = int(lc.n_rays) // int(lc.obs_points) if int(lc.obs_points) else 1
             lc.n_rays = rays
@@ -217,9 +226,9 @@ def bench_train(n, rays, repeats, variant="p3o_cbf", name="", overrides=None):
     (dotted config keys) make the leave-one-out variants of the step's split, e.g.
     ``agent.num_epochs=1`` (the update's share) or ``agent.timeout_bootstrap='drop'``."""
     from shc.agents import learner as learner_lib
-    from shc.envs import nav
+    from shc.train import make_env as make_config_env
     cfg = _apply_overrides(_g1_train_config(variant, n, rays), overrides or {})
-    env = nav.NavEnv(cfg.env)
+    env = make_config_env(cfg.env)
     init, train_step = learner_lib.make_train_step(env, cfg)
     t0 = time.perf_counter()
     state = init(jax.random.PRNGKey(0))
@@ -239,7 +248,8 @@ def bench_train(n, rays, repeats, variant="p3o_cbf", name="", overrides=None):
     label = f"train step {variant}, LiDAR {rays or 0} rays" + (f" [{name}]" if name else "")
     _profile(f"{label} {n}", lambda s: train_step(s)[0], (state,))
     return _row(label, n, steps, compile_s, float(np.median(times)),
-                extra=dict(init_s=round(init_s, 1), overrides=dict(overrides or {})))
+                extra=dict(init_s=round(init_s, 1), overrides=dict(overrides or {}),
+                           variant=variant))
 
 
 # Overrides whose split rows reuse the default config's collected batch (and compile only
@@ -273,13 +283,13 @@ def bench_split(n, rays, repeats, variants=(), variant="p3o_cbf", add=None):
     too. Returns a list of rows (each also passed to ``add`` as soon as it is measured);
     env steps/s of a phase row = batch env steps / phase s."""
     from shc.agents import learner as learner_lib
-    from shc.envs import nav
+    from shc.train import make_env as make_config_env
     rows = []
     base = {}
     for vname, ov in [("", {})] + list(variants):
         cfg = _apply_overrides(_g1_train_config(variant, n, rays), ov)
         T = int(cfg.train.unroll_length)
-        env = nav.NavEnv(cfg.env)
+        env = make_config_env(cfg.env)
         tag = f"LiDAR {rays or 0} rays" + (f" [{vname}]" if vname else "")
         reuse = bool(base) and all(_reuses_batch(k) for k in ov)
         lr = learner_lib.make_learner(env, cfg)
@@ -293,7 +303,7 @@ def bench_split(n, rays, repeats, variants=(), variant="p3o_cbf", add=None):
             c, t, mem = _time(ts.collect, (state, ts.env_params), repeats,
                               f"collect {tag} {n}")
             rows.append(_row(f"collect (rollout) {tag}", n, T, c, t, mem,
-                             extra=dict(overrides=dict(ov), phase="collect")))
+                             extra=dict(overrides=dict(ov), phase="collect", variant=variant)))
             if add:
                 add(rows[-1])
             traj, ro, keys = ts.collect(state, ts.env_params)
@@ -302,7 +312,7 @@ def bench_split(n, rays, repeats, variants=(), variant="p3o_cbf", add=None):
                 base.update(state=state, batch=(traj, ro, keys))
         c, t, mem = _time(ts.update, (state, traj, ro, keys), repeats, f"update {tag} {n}")
         rows.append(_row(f"update {tag}", n, T, c, t, mem,
-                         extra=dict(overrides=dict(ov), phase="update",
+                         extra=dict(overrides=dict(ov), phase="update", variant=variant,
                                     reused_default_batch=reuse)))
         if add:
             add(rows[-1])
@@ -313,9 +323,9 @@ def bench_policy(n, rays, steps, repeats, variant="p3o_cbf"):
     """The actor-critic forward pass alone (normalizer, point encoder, GRU, MLP heads),
     ``steps`` calls scanned, on random observations of the env's spec."""
     from shc.agents import learner as learner_lib
-    from shc.envs import nav
+    from shc.train import make_env as make_config_env
     cfg = _g1_train_config(variant, n, rays)
-    env = nav.NavEnv(cfg.env)
+    env = make_config_env(cfg.env)
     lr = learner_lib.make_learner(env, cfg)
     nets = lr.networks
     params = nets.init(jax.random.PRNGKey(0))
@@ -339,7 +349,7 @@ def bench_policy(n, rays, steps, repeats, variant="p3o_cbf"):
 
     label = f"policy forward, LiDAR {rays or 0} rays"
     c, t, mem = _time(run, (params, obs, carry), repeats, f"{label} {n}")
-    return _row(label, n, steps, c, t, mem)
+    return _row(label, n, steps, c, t, mem, extra=dict(variant=variant))
 
 
 def _shim_device_put_replicated():
@@ -442,6 +452,10 @@ def main(argv=None):
     ap.add_argument("--profile-rows", default="", metavar="REGEX",
                     help="with --profile: trace only the rows whose label matches (a trace "
                          "of one 4-env floor call on the CPU is ~9 MB)")
+    ap.add_argument("--variant", default="",
+                    help="configs/g1.py variant of the policy, train and split rows (default "
+                         "p3o_cbf; the split rows of --tiny: smoke); 'toy' runs them on the "
+                         "toy env (no LiDAR: --train-rays 0)")
     ap.add_argument("--tiny", action="store_true",
                     help="CPU smoke: 4 envs, 2 steps, 1 repeat, 64 rays (options left at their "
                          "defaults); split rows on the smoke config")
@@ -455,6 +469,12 @@ def main(argv=None):
     PROFILE_DIR = a.profile or None
     PROFILE_ROWS = a.profile_rows
     envs = [int(x) for x in a.envs.split(",")]
+    if a.variant:
+        from configs import g1 as g1_configs
+        if a.variant not in g1_configs.VARIANTS:
+            raise SystemExit(f"unknown --variant {a.variant!r}; known: {g1_configs.VARIANTS}")
+    variant = a.variant or "p3o_cbf"
+    split_variant = a.variant or ("smoke" if a.tiny else "p3o_cbf")
     only = set(a.only.split(","))
     known = {"floor", "env", "lidar", "policy", "split", "train", "brax"}
     if only - known:
@@ -502,17 +522,17 @@ def main(argv=None):
         if "policy" in only:
             for r in sorted({0, *[int(x) for x in a.lidar_rays.split(",")]}):
                 add(_guard(f"policy forward LiDAR {r}", n, bench_policy, n, r,
-                           a.steps, a.repeats))
+                           a.steps, a.repeats, variant))
         if "train" in only:
             for r in [int(x) for x in a.train_rays.split(",")]:
                 for vname, ov in [("", {})] + parse_overrides(a.train_variants):
                     add(_guard(f"train step LiDAR {r} {vname}".strip(), n, bench_train, n, r,
-                               a.repeats, "p3o_cbf", vname, ov))
+                               a.repeats, variant, vname, ov))
         if "split" in only:
             for r in [int(x) for x in a.train_rays.split(",")]:
                 res = _guard(f"split LiDAR {r}", n, bench_split, n, r, a.repeats,
                              parse_overrides(a.split_variants),
-                             "smoke" if a.tiny else "p3o_cbf", add)
+                             split_variant, add)
                 if not isinstance(res, list):  # the error row of a failed split
                     add(res)
         if "brax" in only:

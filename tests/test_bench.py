@@ -42,6 +42,11 @@ def test_bench_rejects_unknown_item(tmp_path):
 
     with pytest.raises(SystemExit, match="unknown --only"):
         bench_run.main(["--tiny", "--only", "floor,warp", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="unknown --variant 'p3o-cbf'"):
+        bench_run.main(["--tiny", "--only", "split", "--variant", "p3o-cbf",
+                        "--out", str(tmp_path)])
+    with pytest.raises(ValueError, match="'toy' .the toy env. has no ray-cast LiDAR"):
+        bench_run._g1_train_config("toy", 4, 64)
 
 
 def test_train_variant_overrides_parse_and_apply():
@@ -65,14 +70,27 @@ def test_train_variant_overrides_parse_and_apply():
 
 
 def test_bench_split_rows_reuse_the_default_batch(tmp_path):
-    # The step's two phases on the smoke config: the default's collect + update, then an
-    # update-only variant that reuses the default's batch (no second collect row).
-    bench_run.main(["--tiny", "--only", "split", "--train-rays", "64",
-                    "--split-variants", "epochs2:agent.num_epochs=2", "--out", str(tmp_path)])
+    # The step's two phases: the default's collect + update, then an update-only variant
+    # that reuses the default's batch (no second collect row), and one of a rollout key
+    # that collects its own. On the toy env (--variant toy): the rows' bookkeeping is the
+    # bench's; the G1's collect and update are the training step's, which
+    # tests/test_train_g1.py compiles (on the G1 this test took ~180 s of compiles).
+    bench_run.main(["--tiny", "--only", "split", "--variant", "toy", "--train-rays", "0",
+                    "--split-variants",
+                    "epochs2:agent.num_epochs=2;unroll8:train.unroll_length=8",
+                    "--out", str(tmp_path)])
     rows = json.loads((tmp_path / "bench.json").read_text())["rows"]
-    assert [r.get("phase") for r in rows] == ["collect", "update", "update"], rows
-    assert [r["reused_default_batch"] for r in rows[1:]] == [False, True]
+    assert [r.get("phase") for r in rows] == ["collect", "update", "update",
+                                              "collect", "update"], rows
+    assert [r["reused_default_batch"] for r in rows if r["phase"] == "update"] == [
+        False, True, False]
     assert rows[2]["overrides"] == {"agent.num_epochs": 2}
+    assert rows[3]["overrides"] == {"train.unroll_length": 8}
+    assert {r["variant"] for r in rows} == {"toy"} and {r["num_envs"] for r in rows} == {4}
+    # env steps/s of a phase = its batch's env steps / its seconds: 4 envs x 32 or 8 steps
+    for r in rows:
+        steps = 8 if "train.unroll_length" in r["overrides"] else 32
+        assert math.isclose(r["env_steps_per_s"], 4 * steps / r["call_s"]), r
     for r in rows:
         assert "error" not in r, r
         assert math.isfinite(r["env_steps_per_s"]) and r["env_steps_per_s"] > 0
