@@ -13,16 +13,21 @@ from bench import run as bench_run
 
 
 def test_bench_tiny_rows(tmp_path):
-    bench_run.main(["--tiny", "--only", "floor,policy", "--floor-variants", "dt5:sim_dt=0.005",
+    # The floor variant repeats the default sim_dt: the same program (the persistent
+    # compilation cache serves it), so the row's plumbing is checked without a second
+    # 30-s G1 compile; that an override reaches the env is checked below, uncompiled.
+    bench_run.main(["--tiny", "--only", "floor,policy", "--floor-variants", "dt4:sim_dt=0.004",
                     "--out", str(tmp_path), "--profile", str(tmp_path / "prof"),
                     "--profile-rows", "floor|LiDAR 64"])
     data = json.loads((tmp_path / "bench.json").read_text())
     names = [r["name"] for r in data["rows"]]
     assert names == ["physics floor (mjx.step x substeps)",
-                     "physics floor (mjx.step x substeps) [dt5]",
+                     "physics floor (mjx.step x substeps) [dt4]",
                      "policy forward, LiDAR 0 rays", "policy forward, LiDAR 64 rays"]
-    assert [r["substeps"] for r in data["rows"][:2]] == [5, 4]  # 20 ms of 4 ms / of 5 ms
-    assert data["rows"][1]["overrides"] == {"sim_dt": 0.005}
+    assert [r["substeps"] for r in data["rows"][:2]] == [5, 5]  # 20 ms of 4 ms
+    assert data["rows"][1]["overrides"] == {"sim_dt": 0.004}
+    dt5 = bench_run.make_env(None, {"sim_dt": 0.005})
+    assert dt5.n_substeps == 4 and dt5.mj_model.opt.timestep == 0.005  # 20 ms of 5 ms
     for r in data["rows"]:
         assert "error" not in r, r
         assert r["num_envs"] == 4 and math.isfinite(r["env_steps_per_s"])
@@ -31,7 +36,7 @@ def test_bench_tiny_rows(tmp_path):
     # --profile: one trace per matching row (after its timing), a Perfetto trace in each
     traced = sorted(p.name for p in (tmp_path / "prof").iterdir())
     assert traced == sorted(["physics_floor_mjx_step_x_substeps_4",
-                             "physics_floor_mjx_step_x_substeps_dt5_4",
+                             "physics_floor_mjx_step_x_substeps_dt4_4",
                              "policy_forward_LiDAR_64_rays_4"])
     for d in (tmp_path / "prof").iterdir():
         assert list(d.rglob("*.trace.json.gz")), d
