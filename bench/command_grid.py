@@ -50,17 +50,17 @@ def run_grid(policy: evaluate.Policy, commands: np.ndarray, seconds: float, seed
         policy.env_cfg, len(commands), seed, seconds)
     base = evaluate.eval_params(env)
 
-    def one(cmd, layout, key, policy_params, init_carry):
-        pin = lambda v: jnp.stack([v, v])  # noqa: E731  a range of one value
-        params = base.replace(cmd_lin_x=pin(cmd[0]), cmd_lin_y=pin(cmd[1]),
-                              cmd_yaw=pin(cmd[2]), cmd_zero_prob=jnp.zeros(()))
-        return evaluate.joystick_trial(env, params, policy.policy_fn, policy_params,
-                                       init_carry, layout, key, num_steps, settle)
+    def pinned(cmd):  # each command range of one value: the env samples exactly ``cmd``
+        pin = lambda v: jnp.stack([v, v])  # noqa: E731
+        return base.replace(cmd_lin_x=pin(cmd[0]), cmd_lin_y=pin(cmd[1]),
+                            cmd_yaw=pin(cmd[2]), cmd_zero_prob=jnp.zeros(()))
 
     t0 = time.time()
-    sweep = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None, None)))
-    out = jax.device_get(sweep(jnp.asarray(commands), layouts, reset_keys, policy.params,
-                               policy.init_carry))
+    # The gait check's sweep (one program for both), with per-trial env params
+    sweep = evaluate.make_joystick_sweep(env, policy.policy_fn, num_steps, settle)
+    params = evaluate.strongly_typed(jax.vmap(pinned)(jnp.asarray(commands)))
+    out = jax.device_get(sweep(params, policy.params,
+                               policy.init_carry, layouts, reset_keys))
     out = {k: np.asarray(v) for k, v in out.items()}
     log(f"[grid] {policy.name}: {len(commands)} commands x {num_steps} steps in "
         f"{time.time() - t0:.1f} s (compile included)")

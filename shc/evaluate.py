@@ -257,13 +257,29 @@ def joystick_trial(env, env_params, policy_fn, policy_params, init_carry, layout
 def make_joystick_sweep(env, policy_fn: Callable, num_steps: int, settle_steps: int,
                         mesh=None) -> Callable:
     """``sweep(env_params, policy_params, init_carry, layouts, keys) -> metrics {name:
-    [N]}`` of :func:`joystick_trial`, jitted, the trials split over ``mesh``."""
+    [N]}`` of :func:`joystick_trial`, jitted, the trials split over ``mesh``. The env
+    params are per trial (leading axis N; :func:`trial_params` repeats one set): the gait
+    check and ``bench.command_grid`` (a pinned command per trial) run the same program."""
 
     def one(env_params, policy_params, init_carry, layout, key):
         return joystick_trial(env, env_params, policy_fn, policy_params, init_carry, layout,
                               key, num_steps, settle_steps)
 
-    return sharded_vmap(one, (None, None, None, 0, 0), mesh)
+    return sharded_vmap(one, (0, None, None, 0, 0), mesh)
+
+
+def strongly_typed(tree):
+    """Each leaf of ``tree`` as a strongly typed array of its own dtype: a weakly typed
+    leaf (``jnp.array(0.5)``) traces another program than the same value built with an
+    explicit dtype, so sweeps canonicalize their env params to share one."""
+    return jax.tree.map(lambda x: jnp.asarray(x, jnp.result_type(x)), tree)
+
+
+def trial_params(env_params, n: int):
+    """``env_params`` (strongly typed) repeated along a new leading trial axis of
+    length ``n``."""
+    return jax.tree.map(lambda x: jnp.broadcast_to(x, (n, *x.shape)),
+                        strongly_typed(env_params))
 
 
 def joystick_batch(env_cfg, trials: int, seed: int, seconds: float):
@@ -296,8 +312,8 @@ def run_joystick(policy: Policy, trials: int, seed: int, *, seconds: float | Non
     t0 = time.time()
     sweep = make_joystick_sweep(env, policy.policy_fn, num_steps,
                                 int(round(JOYSTICK_SETTLE_S / dt)), mesh=mesh)
-    m = jax.device_get(sweep(eval_params(env), policy.params, policy.init_carry, layouts,
-                             reset_keys))
+    m = jax.device_get(sweep(trial_params(eval_params(env), trials), policy.params,
+                             policy.init_carry, layouts, reset_keys))
     log(f"[eval] {policy.name}: {trials} joystick trials x {num_steps} steps in "
         f"{time.time() - t0:.1f} s")
     return {k: np.asarray(v) for k, v in m.items()}
