@@ -395,16 +395,34 @@ def test_walking_into_an_obstacle_terminates(g1_env, g1_fns):
 
 def test_brax_adapter_runs_with_brax_wrappers(g1_env):
     from brax.envs.wrappers import training as brax_wrappers
+    from shc.envs import toy
     from shc.envs.brax_env import BraxNavEnv
 
+    # The G1 behind Brax's training wrappers: sizes, and the wrapped reset / step traced
+    # (not compiled: that was a 60-s G1 compile; the G1 step itself runs in the tests above).
     benv = BraxNavEnv(g1_env, nominal_params(g1_env))
     assert benv.observation_size == 10 * 129 and benv.action_size == 29
     wrapped = brax_wrappers.wrap(benv, episode_length=5, action_repeat=1)
-    state = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
-    step = jax.jit(wrapped.step)
-    for _ in range(6):
-        state = step(state, jnp.zeros((2, 29)))
-    assert state.obs.shape == (2, 1290)
-    assert np.all(np.isfinite(np.asarray(state.obs)))
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    s0 = jax.eval_shape(wrapped.reset, keys)
+    s1 = jax.eval_shape(wrapped.step, s0, jax.ShapeDtypeStruct((2, 29), jnp.float32))
+    assert s0.obs.shape == s1.obs.shape == (2, 1290) and s1.done.shape == (2,)
+    assert set(s1.metrics) == set(s0.metrics)
     with pytest.raises(ValueError, match="lidar"):
         BraxNavEnv(g1_env, obs_keys=("lidar",))
+    # The adapter run by the wrappers, on the toy env (same env protocol): Brax's time
+    # limit truncates at step 5, its auto-reset puts back the first state, then counts anew.
+    tenv = toy.ToyEnv()
+    twrapped = brax_wrappers.wrap(BraxNavEnv(tenv), episode_length=5, action_repeat=1)
+    state = first = jax.jit(twrapped.reset)(keys)
+    step = jax.jit(twrapped.step)
+    for i in range(5):
+        assert not np.any(np.asarray(state.done)), i
+        state = step(state, jnp.zeros((2, 2)))  # standing still: the toy env never ends
+    np.testing.assert_array_equal(state.done, [1.0, 1.0])
+    np.testing.assert_array_equal(state.info["truncation"], [1.0, 1.0])
+    np.testing.assert_array_equal(state.obs, first.obs)
+    np.testing.assert_array_equal(state.pipeline_state.pos, first.pipeline_state.pos)
+    state = step(state, jnp.zeros((2, 2)))
+    np.testing.assert_array_equal(state.done, [0.0, 0.0])
+    np.testing.assert_array_equal(state.info["steps"], [1.0, 1.0])

@@ -4,7 +4,10 @@ So that Brax's own wrappers and trainers (``brax.training.agents.ppo``, the
 reference learner of the benchmarks) run the shc environment. The whole NavEnv
 state travels as ``pipeline_state`` (Brax's AutoResetWrapper swaps it with the
 first state of the episode, as it does for any Brax env); the observation is
-the flattened concatenation of ``obs_keys``.
+the flattened concatenation of ``obs_keys``. Nothing in it is G1-specific: any env of
+shc's protocol (``reset(params, key)``, ``step(params, state, action)``,
+``observation_spec``, a state with ``obs`` / ``reward`` / ``done`` / ``metrics``) fits,
+e.g. :class:`shc.envs.toy.ToyEnv`, on which the tests run Brax's wrappers.
 
 Brax treats ``done`` as termination unless ``info['truncation']`` says
 otherwise; its EpisodeWrapper sets that flag for its own time limit. Episodes
