@@ -94,11 +94,10 @@ def test_bench_split_rows_reuse_the_default_batch(tmp_path):
     assert {r["variant"] for r in rows} == {"toy"} and {r["num_envs"] for r in rows} == {4}
     # env steps/s of a phase = its batch's env steps / its seconds: 4 envs x 32 or 8 steps
     for r in rows:
-        steps = 8 if "train.unroll_length" in r["overrides"] else 32
-        assert math.isclose(r["env_steps_per_s"], 4 * steps / r["call_s"]), r
-    for r in rows:
         assert "error" not in r, r
         assert math.isfinite(r["env_steps_per_s"]) and r["env_steps_per_s"] > 0
+        steps = 8 if "train.unroll_length" in r["overrides"] else 32
+        assert math.isclose(r["env_steps_per_s"], 4 * steps / r["call_s"]), r
 
 
 def test_reward_breakdown_of_the_committed_policy():

@@ -416,13 +416,19 @@ def test_brax_adapter_runs_with_brax_wrappers(g1_env):
     twrapped = brax_wrappers.wrap(BraxNavEnv(tenv), episode_length=5, action_repeat=1)
     state = first = jax.jit(twrapped.reset)(keys)
     step = jax.jit(twrapped.step)
-    for i in range(5):
+    up = jnp.tile(jnp.array([0.0, 1.0]), (2, 1))  # 0.1 m a step sideways: nothing ends it
+    for i in range(4):
+        state = step(state, up)
         assert not np.any(np.asarray(state.done)), i
-        state = step(state, jnp.zeros((2, 2)))  # standing still: the toy env never ends
+    np.testing.assert_allclose(state.pipeline_state.pos - first.pipeline_state.pos,
+                               [[0.0, 0.4], [0.0, 0.4]], atol=1e-6)
+    state = step(state, up)  # step 5: the time limit
     np.testing.assert_array_equal(state.done, [1.0, 1.0])
     np.testing.assert_array_equal(state.info["truncation"], [1.0, 1.0])
-    np.testing.assert_array_equal(state.obs, first.obs)
     np.testing.assert_array_equal(state.pipeline_state.pos, first.pipeline_state.pos)
-    state = step(state, jnp.zeros((2, 2)))
+    np.testing.assert_array_equal(state.obs, first.obs)
+    state = step(state, up)
     np.testing.assert_array_equal(state.done, [0.0, 0.0])
     np.testing.assert_array_equal(state.info["steps"], [1.0, 1.0])
+    np.testing.assert_allclose(state.pipeline_state.pos - first.pipeline_state.pos,
+                               [[0.0, 0.1], [0.0, 0.1]], atol=1e-6)
