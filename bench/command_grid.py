@@ -58,8 +58,7 @@ def run_grid(policy: evaluate.Policy, commands: np.ndarray, seconds: float, seed
     t0 = time.time()
     # The gait check's sweep (one program for both), with per-trial env params
     sweep = evaluate.make_joystick_sweep(env, policy.policy_fn, num_steps, settle)
-    params = evaluate.strongly_typed(jax.vmap(pinned)(jnp.asarray(commands)))
-    out = jax.device_get(sweep(params, policy.params,
+    out = jax.device_get(sweep(jax.vmap(pinned)(jnp.asarray(commands)), policy.params,
                                policy.init_carry, layouts, reset_keys))
     out = {k: np.asarray(v) for k, v in out.items()}
     log(f"[grid] {policy.name}: {len(commands)} commands x {num_steps} steps in "

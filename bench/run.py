@@ -146,7 +146,7 @@ def bench_env(env, n, steps, repeats, name):
     return _row(name, n, steps, c, t, mem)
 
 
-def _g1_train_config(variant, n, rays):
+def _train_config(variant, n, rays):
     """configs/g1.py:``variant`` at ``n`` envs on one device with ``rays`` LiDAR rays
     (0: LiDAR off). The env is the config's own (``env.kind``: the G1, or the toy env,
     whose fake point cloud is not ray-cast: ``rays`` must then be 0, and it is off)."""
@@ -227,7 +227,7 @@ def bench_train(n, rays, repeats, variant="p3o_cbf", name="", overrides=None):
     ``agent.num_epochs=1`` (the update's share) or ``agent.timeout_bootstrap='drop'``."""
     from shc.agents import learner as learner_lib
     from shc.train import make_env as make_config_env
-    cfg = _apply_overrides(_g1_train_config(variant, n, rays), overrides or {})
+    cfg = _apply_overrides(_train_config(variant, n, rays), overrides or {})
     env = make_config_env(cfg.env)
     init, train_step = learner_lib.make_train_step(env, cfg)
     t0 = time.perf_counter()
@@ -287,7 +287,7 @@ def bench_split(n, rays, repeats, variants=(), variant="p3o_cbf", add=None):
     rows = []
     base = {}
     for vname, ov in [("", {})] + list(variants):
-        cfg = _apply_overrides(_g1_train_config(variant, n, rays), ov)
+        cfg = _apply_overrides(_train_config(variant, n, rays), ov)
         T = int(cfg.train.unroll_length)
         env = make_config_env(cfg.env)
         tag = f"LiDAR {rays or 0} rays" + (f" [{vname}]" if vname else "")
@@ -324,7 +324,7 @@ def bench_policy(n, rays, steps, repeats, variant="p3o_cbf"):
     ``steps`` calls scanned, on random observations of the env's spec."""
     from shc.agents import learner as learner_lib
     from shc.train import make_env as make_config_env
-    cfg = _g1_train_config(variant, n, rays)
+    cfg = _train_config(variant, n, rays)
     env = make_config_env(cfg.env)
     lr = learner_lib.make_learner(env, cfg)
     nets = lr.networks
@@ -397,7 +397,7 @@ def bench_brax(n, unroll_length=24, num_minibatches=4, epochs=5, steps_per_epoch
 
     from brax.training.agents.ppo import networks as brax_nets
     # Same MLP widths as the shc actor and critics (configs/g1.py), not Brax's defaults.
-    cfg_nets = _g1_train_config("p3o_cbf", n, 0).agent.network
+    cfg_nets = _train_config("p3o_cbf", n, 0).agent.network
     factory = functools.partial(brax_nets.make_ppo_networks,
                                 policy_hidden_layer_sizes=tuple(cfg_nets.actor_hidden),
                                 value_hidden_layer_sizes=tuple(cfg_nets.critic_hidden),

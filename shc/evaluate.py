@@ -259,27 +259,33 @@ def make_joystick_sweep(env, policy_fn: Callable, num_steps: int, settle_steps: 
     """``sweep(env_params, policy_params, init_carry, layouts, keys) -> metrics {name:
     [N]}`` of :func:`joystick_trial`, jitted, the trials split over ``mesh``. The env
     params are per trial (leading axis N; :func:`trial_params` repeats one set): the gait
-    check and ``bench.command_grid`` (a pinned command per trial) run the same program."""
+    check and ``bench.command_grid`` (a pinned command per trial) run the same program.
+    The sweep makes them strongly typed first (:func:`strongly_typed`), so that how a
+    caller built them does not pick the program."""
 
     def one(env_params, policy_params, init_carry, layout, key):
         return joystick_trial(env, env_params, policy_fn, policy_params, init_carry, layout,
                               key, num_steps, settle_steps)
 
-    return sharded_vmap(one, (0, None, None, 0, 0), mesh)
+    call = sharded_vmap(one, (0, None, None, 0, 0), mesh)
+
+    def sweep(env_params, policy_params, init_carry, layouts, keys):
+        return call(strongly_typed(env_params), policy_params, init_carry, layouts, keys)
+
+    sweep.jitted, sweep.mesh = call.jitted, call.mesh
+    return sweep
 
 
 def strongly_typed(tree):
     """Each leaf of ``tree`` as a strongly typed array of its own dtype: a weakly typed
     leaf (``jnp.array(0.5)``) traces another program than the same value built with an
-    explicit dtype, so sweeps canonicalize their env params to share one."""
+    explicit dtype."""
     return jax.tree.map(lambda x: jnp.asarray(x, jnp.result_type(x)), tree)
 
 
 def trial_params(env_params, n: int):
-    """``env_params`` (strongly typed) repeated along a new leading trial axis of
-    length ``n``."""
-    return jax.tree.map(lambda x: jnp.broadcast_to(x, (n, *x.shape)),
-                        strongly_typed(env_params))
+    """``env_params`` repeated along a new leading trial axis of length ``n``."""
+    return jax.tree.map(lambda x: jnp.broadcast_to(x, (n, *jnp.shape(x))), env_params)
 
 
 def joystick_batch(env_cfg, trials: int, seed: int, seconds: float):

@@ -51,7 +51,7 @@ def test_bench_rejects_unknown_item(tmp_path):
         bench_run.main(["--tiny", "--only", "split", "--variant", "p3o-cbf",
                         "--out", str(tmp_path)])
     with pytest.raises(ValueError, match="'toy' .the toy env. has no ray-cast LiDAR"):
-        bench_run._g1_train_config("toy", 4, 64)
+        bench_run._train_config("toy", 4, 64)
 
 
 def test_train_variant_overrides_parse_and_apply():
