@@ -17,6 +17,32 @@ elif os.environ.get("MENAGERIE_ROOT"):
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                            " --xla_backend_optimization_level=0"
                            " --xla_llvm_disable_expensive_passes=true").strip()
+# XLA's older CPU code emitters compile the G1 programs ~30 % faster than its fusion
+# emitters (the cold suite on 2 cores: 16 min 46 s -> 14 min 7 s, BENCHMARKS.md). An
+# XLA that no longer knows the flag would abort at its first backend, so it is only
+# added where a probe with this jaxlib accepted it (cached per jaxlib version).
+_FAST_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
+
+
+def _xla_accepts(flag: str) -> bool:
+    import importlib.metadata
+    import subprocess
+    import sys
+
+    version = importlib.metadata.version("jaxlib")
+    mark = pathlib.Path(tempfile.gettempdir()) / f"shc-xla-flag-{version}-{flag.strip('-')}"
+    if not mark.exists():
+        env = dict(os.environ, XLA_FLAGS=flag, JAX_PLATFORMS="cpu")
+        ok = subprocess.run([sys.executable, "-c", "import jax; jax.devices()"], env=env,
+                            capture_output=True).returncode == 0
+        tmp = mark.with_name(f"{mark.name}.{os.getpid()}")
+        tmp.write_text("1" if ok else "0")
+        os.replace(tmp, mark)  # atomic: the other xdist worker reads all or nothing
+    return mark.read_text() == "1"
+
+
+if "fusion_emitters" not in os.environ["XLA_FLAGS"] and _xla_accepts(_FAST_EMITTERS):
+    os.environ["XLA_FLAGS"] += " " + _FAST_EMITTERS
 # Share compiled programs between this process and the CLI subprocesses it starts.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       os.path.join(tempfile.gettempdir(), "shc-test-jax-cache"))
