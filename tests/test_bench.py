@@ -132,3 +132,33 @@ def test_reward_breakdown_rejects_a_level_outside_the_curriculum():
 
     with pytest.raises(ValueError, match="level"):
         reward_breakdown.breakdown("unused", level=1.5)
+
+
+def test_lidar_sensitivity_counterfactual_is_exact():
+    # One program, two levels. Level 0: no obstacle anywhere, so the obstacle-free recast
+    # is the real scan and the two policy copies act identically at every step. Level 1:
+    # the recast with the obstacles kept reproduces the env's own observation exactly
+    # (same rays, pose and noise key), and at step 0 both copies read the same scan.
+    import os
+
+    import numpy as np
+
+    from bench import lidar_sensitivity
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    free, full = lidar_sensitivity.sensitivity(
+        os.path.join(root, "training", "locomotion", "policy"), [0.0, 1.0], envs=1, steps=3)
+    assert free["check_max_err"] == 0.0 and full["check_max_err"] == 0.0
+    assert np.all(free["changed"] == 0) and np.all(free["diff"] == 0.0)
+    assert full["diff"][0, 0] == 0.0
+    assert np.all(np.isfinite(full["diff"])) and np.all(full["changed"] >= 0)
+    rows = lidar_sensitivity.table(full)
+    assert [r[0] for r in rows] == [b[2] for b in lidar_sensitivity.BANDS]
+    assert sum(r[1] for r in rows) == int(full["alive"][:, 1:].sum())
+
+
+def test_lidar_sensitivity_rejects_a_level_outside_the_curriculum():
+    from bench import lidar_sensitivity
+
+    with pytest.raises(ValueError, match="level"):
+        lidar_sensitivity.sensitivity("unused", [0.5, 1.5])

@@ -1,0 +1,154 @@
+"""How much a policy's actions depend on the obstacles it sees: a counterfactual LiDAR probe.
+
+    python -m bench.lidar_sensitivity --checkpoint training/p3o_cbf/policy [--level 1.0 ...]
+
+Runs ``--envs`` goal-directed episodes on the training curriculum's layouts at difficulty
+``--level`` (the checkpoint's layout config, joystick episodes left out) with the
+deterministic policy. At every control step a second copy of the policy (its own GRU
+carry) reads the same observation except that its LiDAR scan is cast with every obstacle
+removed: same pose, same rays of the scan window, same sensor noise key, so the scans differ
+exactly where obstacles return points. The robot is driven by the real policy only.
+
+It prints, per band of the nearest-obstacle distance ``d_obs`` (unsafe < 0.6 m,
+uncomfortable 0.6-1.2 m, 1.2-2.5 m, farther), the RMS over joints of the action difference
+``a(real scan) - a(obstacle-free scan)`` in units of the policy's action std, and how many
+scan points the obstacles changed. A policy that avoids obstacles from its LiDAR must act
+differently when they are near (a large difference in the near bands); one that ignores the
+obstacles shows the same small difference in every band. A check first recasts the real scan
+through the same path (obstacles kept) and requires it to equal the env's observation.
+
+A CPU diagnostic: 4 envs x 250 steps take ~3 min on 2 cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+BANDS = ((0.0, 0.6, "unsafe <0.6"), (0.6, 1.2, "uncomf 0.6-1.2"), (1.2, 2.5, "1.2-2.5"),
+         (2.5, np.inf, ">2.5"))
+
+
+def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
+                seed: int = 1) -> list[dict]:
+    """For each difficulty in ``levels`` (one compiled program serves them all):
+    {"level", "d_obs", "diff", "changed", "alive", "check_max_err"}, per env and step the
+    nearest obstacle distance (m), the RMS action difference in units of the action std,
+    the number of scan points that differ, whether the step is alive, and the largest
+    |recast - observed| of the recast check (must be 0)."""
+    from shc import evaluate
+    from shc.agents import load_policy
+    from shc.envs import nav, scenarios
+
+    levels = [float(x) for x in levels]
+    for level in levels:
+        if not 0.0 <= level <= 1.0:
+            raise ValueError(f"--level must be a curriculum difficulty in [0, 1], got {level}")
+    env_cfg = evaluate.load_env_config(checkpoint)
+    if not env_cfg.lidar.enabled:
+        raise ValueError(f"{checkpoint} was trained without LiDAR: nothing to probe")
+    env = nav.NavEnv(env_cfg)
+    lidar = env._lidar  # noqa: SLF001 (the env's own LiDAR observation)
+    params = env.default_params()
+    policy_fn, pp, carry0 = load_policy(checkpoint)
+    std = np.exp(np.asarray(pp["params"]["log_std"], np.float64))
+    layout_cfg = ml_collections.ConfigDict(env_cfg.layout.to_dict())
+    layout_cfg.joystick_prob = 0.0
+
+    def recast(prev_info, st, keep_obstacles: bool):
+        """The scan of ``st`` (the state after a step from ``prev_info``) cast again,
+        with the step's own key and scan window; obstacles kept or removed."""
+        _, _, _, k_obs = jax.random.split(prev_info.rng, 4)  # as NavEnv.step splits it
+        _, k_obs = jax.random.split(k_obs)  # as NavEnv._observe (its proprio noise first)
+        o = st.info.obstacles
+        if not keep_obstacles:
+            o = o.replace(active=jnp.zeros_like(o.active))
+        info = st.info.replace(lidar_index=prev_info.lidar_index, obstacles=o)
+        lo, _ = lidar.observe(params.lidar, k_obs, st.data, info)
+        return lo
+
+    def one(key, level):
+        k_layout, key = jax.random.split(key)
+        layout = scenarios.training_layout(k_layout, env.slot_kinds, layout_cfg, level)
+        st0 = env.reset_to_layout(params, key, layout)  # both copies read its real scan
+
+        def body(c, t):
+            st, carry, carry_cf, obs_cf, done = c
+            a, n_carry = policy_fn(pp, carry, st.obs)
+            a_cf, n_carry_cf = policy_fn(pp, carry_cf, obs_cf)
+            ns = env.step(params, st, a)
+            same = recast(st.info, ns, True)
+            free = recast(st.info, ns, False)
+            err = jnp.max(jnp.abs(jnp.where(ns.obs["lidar_mask"][:, None], same["lidar"]
+                                            - ns.obs["lidar"], 0.0)))
+            err = jnp.maximum(err, jnp.any(same["lidar_mask"] != ns.obs["lidar_mask"]) * 1e9)
+            nobs_cf = dict(ns.obs, **free)
+            changed = jnp.sum((free["lidar_mask"] != ns.obs["lidar_mask"])
+                              | (jnp.linalg.norm(free["lidar"] - ns.obs["lidar"], axis=-1) > 1e-6))
+            alive = ~done
+            diff = jnp.sqrt(jnp.mean(((a - a_cf) / std) ** 2))
+            rec = dict(d_obs=st.metrics["d_obs"], diff=diff, alive=alive,
+                       changed=changed, err=jnp.where(alive, err, 0.0))
+            c = (ns, n_carry, n_carry_cf, nobs_cf, done | (ns.done > 0))
+            return c, rec
+
+        c0 = (st0, carry0, carry0, st0.obs, jnp.zeros((), bool))
+        _, rec = jax.lax.scan(body, c0, jnp.arange(steps))
+        return rec
+
+    run = jax.jit(jax.vmap(one, in_axes=(0, None)))
+    keys = jax.random.split(jax.random.PRNGKey(seed), envs)
+    out = []
+    for level in levels:
+        rec = jax.device_get(run(keys, jnp.float32(level)))
+        out.append(dict(level=level, d_obs=np.asarray(rec["d_obs"]),
+                        diff=np.asarray(rec["diff"]), changed=np.asarray(rec["changed"]),
+                        alive=np.asarray(rec["alive"]), check_max_err=float(np.max(rec["err"]))))
+    return out
+
+
+def table(r: dict) -> list[tuple[str, int, float, float]]:
+    """(band, alive steps, mean action difference / std, mean changed scan points)."""
+    rows = []
+    # step 0 is skipped: both copies read the same first (real) scan
+    alive = r["alive"][:, 1:]
+    d, diff, ch = r["d_obs"][:, 1:], r["diff"][:, 1:], r["changed"][:, 1:]
+    for lo, hi, name in BANDS:
+        m = alive & (d >= lo) & (d < hi)
+        n = int(m.sum())
+        rows.append((name, n, float(diff[m].mean()) if n else float("nan"),
+                     float(ch[m].mean()) if n else float("nan")))
+    return rows
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", required=True, action="append",
+                    help="policy export or run folder (repeat to compare)")
+    ap.add_argument("--level", type=float, action="append",
+                    help="curriculum difficulty in [0, 1] (repeat; default 1.0)")
+    ap.add_argument("--envs", type=int, default=4)
+    ap.add_argument("--steps", type=int, default=250)
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args(argv)
+    for ck in args.checkpoint:
+        t0 = time.time()
+        for r in sensitivity(ck, args.level or [1.0], args.envs, args.steps, args.seed):
+            if r["check_max_err"] > 1e-5:
+                raise SystemExit(f"recast check failed for {ck}: max |recast - observed| = "
+                                 f"{r['check_max_err']:.3g}")
+            print(f"\n{ck}  level {r['level']}  {args.envs} envs x {args.steps} steps "
+                  f"({time.time() - t0:.0f} s so far; recast check max err "
+                  f"{r['check_max_err']:.1e})")
+            print(f"{'d_obs band':<16}{'steps':>7}{'|a-a_free|/std':>16}{'pts changed':>13}")
+            for name, n, dif, ch in table(r):
+                print(f"{name:<16}{n:>7}{dif:>16.3f}{ch:>13.1f}")
+
+
+if __name__ == "__main__":
+    main()
