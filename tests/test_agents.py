@@ -562,6 +562,40 @@ def test_toy_env_protocol():
     assert float(state.metrics["success"]) == 0.0
 
 
+def test_toy_hazard_jitter_moves_the_disc_per_episode():
+    """Each reset draws the disc's centre within the jitter box; the LiDAR ring, the
+    privileged offset and the hazard cost all follow that centre; no jitter: fixed."""
+    cfg = default_config()
+    cfg.hazard_jitter = (0.1, 0.5)
+    env = ToyEnv(cfg)
+    params = env.default_params()
+    states = jax.vmap(env.reset, in_axes=(None, 0))(params, jax.random.split(
+        jax.random.PRNGKey(0), 64))
+    shift = np.asarray(states.hazard - params.hazard_center)
+    assert np.all(np.abs(shift[:, 0]) <= 0.1) and np.all(np.abs(shift[:, 1]) <= 0.5)
+    assert shift[:, 1].std() > 0.2  # spread over the box, not a constant
+    hz, pos = np.asarray(states.hazard), np.asarray(states.pos)
+    np.testing.assert_allclose(np.asarray(states.obs["privileged"][:, :2]), hz - pos,
+                               rtol=0, atol=1e-6)
+    pts = np.asarray(states.obs["lidar"][:, :, :2]) + pos[:, None]  # back to the world frame
+    valid = np.asarray(states.obs["lidar_mask"])
+    radius = np.linalg.norm(pts - hz[:, None], axis=-1)
+    np.testing.assert_allclose(radius[valid], float(params.hazard_radius), atol=1e-5)
+    # an agent placed at its episode's centre is in the hazard; at the fixed centre, not
+    # necessarily (the disc moved)
+    inside = jax.vmap(lambda s: env.step(params, s.replace(pos=s.hazard), jnp.zeros(2)))(states)
+    assert np.all(np.asarray(inside.cost[:, 0]) == 1.0)
+    fixed = jax.vmap(env.reset, in_axes=(None, 0))(
+        params, jax.random.split(jax.random.PRNGKey(0), 4))
+    base = jax.vmap(ToyEnv(default_config()).reset, in_axes=(None, 0))(
+        params, jax.random.split(jax.random.PRNGKey(0), 4))
+    np.testing.assert_array_equal(np.asarray(base.hazard),
+                                  np.tile(np.asarray(params.hazard_center), (4, 1)))
+    np.testing.assert_array_equal(np.asarray(base.pos), np.asarray(fixed.pos))  # same starts
+    with pytest.raises(ValueError, match="hazard_jitter"):
+        ToyEnv(dict(hazard_jitter=(0.1, -0.1)))
+
+
 def test_toy_env_vmaps_and_lidar_mask():
     env = ToyEnv()
     params = env.default_params()

@@ -20,7 +20,11 @@ towards the goal (``+1`` per step when moving straight at full speed) plus a
 bonus when the goal is reached, minus a small action penalty. A hazard disc
 (radius ``hazard_radius``, centre ``(0, hazard_offset)``) blocks the straight line
 between start and goal: cost ``"hazard"`` is 1 for every step that ends inside it.
-The small offset breaks the up/down symmetry so one detour side is shorter. A
+The small offset breaks the up/down symmetry so one detour side is shorter. With
+``hazard_jitter`` = (jx, jy) > 0 each episode moves the disc by U(-jx, jx) x U(-jy, jy)
+(the state's ``hazard``): only the LiDAR points and the critics' privileged inputs tell
+where it is, so a policy must read its LiDAR to pick the detour side (the test of the
+LiDAR pathway's learning). A
 second cost ``"wall"`` is 1 for every step that ends with ``|y| > wall_y``, so a
 detour around the hazard must stay reasonably tight. The greedy (reward-only)
 policy walks straight through the hazard; the constrained optimum walks around.
@@ -73,6 +77,7 @@ def default_config() -> ml_collections.ConfigDict:
     c.num_points = 8
     c.num_pad_points = 4
     c.sense_range = 1.0
+    c.hazard_jitter = (0.0, 0.0)  # per-episode (x, y) half-ranges of the disc's shift
     c.second_cost = True
     c.curriculum = False
     return c
@@ -88,6 +93,7 @@ class ToyParams:
 @flax.struct.dataclass
 class ToyState:
     pos: jax.Array          # f32 [2]
+    hazard: jax.Array       # f32 [2] this episode's hazard centre
     vel: jax.Array          # f32 [2]
     prev_action: jax.Array  # f32 [2]
     t: jax.Array            # i32 []
@@ -123,6 +129,10 @@ class ToyEnv:
         self.sense_range = float(get("sense_range"))
         self.second_cost = bool(get("second_cost"))
         self.curriculum = bool(get("curriculum"))
+        self.hazard_jitter = tuple(float(v) for v in get("hazard_jitter"))
+        if len(self.hazard_jitter) != 2 or min(self.hazard_jitter) < 0:
+            raise ValueError(f"toy hazard_jitter must be two half-ranges >= 0, got "
+                             f"{self.hazard_jitter}")
         self.arena = (2.0, 1.5)
         self.cost_names = ("hazard", "wall") if self.second_cost else ("hazard",)
         self.action_size = 2
@@ -148,6 +158,10 @@ class ToyEnv:
 
     def reset(self, params: ToyParams, key: jax.Array) -> ToyState:
         kx, ky = jax.random.split(key)
+        kh = jax.random.fold_in(key, 1)  # apart: the start draws stay those of no jitter
+        shift = jnp.asarray(self.hazard_jitter, jnp.float32) * jax.random.uniform(
+            kh, (2,), minval=-1.0, maxval=1.0)
+        hazard = params.hazard_center + shift
         pos = jnp.stack([-1.0 + 0.5 * self.start_noise * jax.random.uniform(kx, (), minval=-1, maxval=1),
                          self.start_noise * jax.random.uniform(ky, (), minval=-1, maxval=1)])
         zeros2 = jnp.zeros(2, jnp.float32)
@@ -157,8 +171,8 @@ class ToyEnv:
         m = len(self.cost_names)
         metrics = self._metrics(params, pos, jnp.zeros(()), jnp.zeros(()), jnp.zeros(()),
                                 jnp.zeros(m))
-        return ToyState(pos=pos, vel=zeros2, prev_action=zeros2, t=t, history=history,
-                        obs=self._obs(params, pos, history, t),
+        return ToyState(pos=pos, hazard=hazard, vel=zeros2, prev_action=zeros2, t=t,
+                        history=history, obs=self._obs(params, hazard, pos, history, t),
                         reward=jnp.zeros(()), cost=jnp.zeros(m), done=jnp.zeros(()),
                         truncated=jnp.zeros(()), metrics=metrics)
 
@@ -180,7 +194,7 @@ class ToyEnv:
         truncated = timeout * (1.0 - terminated)
         act_pen = self.action_cost * jnp.sum(a ** 2)
         reward = progress + self.goal_bonus * success - act_pen
-        in_hazard = (jnp.linalg.norm(pos - params.hazard_center)
+        in_hazard = (jnp.linalg.norm(pos - state.hazard)
                      < params.hazard_radius).astype(jnp.float32)
         costs = [in_hazard]
         if self.second_cost:
@@ -189,8 +203,9 @@ class ToyEnv:
         frame = self._frame(params, pos, vel, a)
         history = jnp.concatenate([state.history[1:], frame[None]], axis=0)
         metrics = self._metrics(params, pos, progress, act_pen, success, cost)
-        return ToyState(pos=pos, vel=vel, prev_action=a, t=t, history=history,
-                        obs=self._obs(params, pos, history, t), reward=reward, cost=cost,
+        return ToyState(pos=pos, hazard=state.hazard, vel=vel, prev_action=a, t=t,
+                        history=history, obs=self._obs(params, state.hazard, pos, history, t),
+                        reward=reward, cost=cost,
                         done=done, truncated=truncated, metrics=metrics)
 
     # -- curriculum hooks (only bound when cfg.curriculum) ---------------------------
@@ -212,11 +227,11 @@ class ToyEnv:
     def _frame(self, params, pos, vel, action):
         return jnp.concatenate([params.goal - pos, vel / self.max_step, action]).astype(jnp.float32)
 
-    def _obs(self, params, pos, history, t):
+    def _obs(self, params, hazard, pos, history, t):
         obs = {"proprio": history}
         if self.lidar:
             ang = jnp.linspace(0.0, 2 * np.pi, self.num_points, endpoint=False)
-            ring = params.hazard_center + params.hazard_radius * jnp.stack(
+            ring = hazard + params.hazard_radius * jnp.stack(
                 [jnp.cos(ang), jnp.sin(ang)], axis=-1)
             rel = ring - pos
             valid = jnp.linalg.norm(rel, axis=-1) < self.sense_range
@@ -226,9 +241,9 @@ class ToyEnv:
             obs["lidar"] = jnp.concatenate([pts, pad], axis=0).astype(jnp.float32)
             obs["lidar_mask"] = jnp.concatenate(
                 [valid, jnp.zeros(self.num_pad_points, bool)])
-        sd = jnp.linalg.norm(pos - params.hazard_center) - params.hazard_radius
+        sd = jnp.linalg.norm(pos - hazard) - params.hazard_radius
         obs["privileged"] = jnp.concatenate(
-            [params.hazard_center - pos, sd[None],
+            [hazard - pos, sd[None],
              (t / self.episode_length)[None]]).astype(jnp.float32)
         return obs
 
