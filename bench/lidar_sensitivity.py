@@ -14,8 +14,9 @@ uncomfortable 0.6-1.2 m, 1.2-2.5 m, farther), the RMS over joints of the action 
 ``a(real scan) - a(obstacle-free scan)`` in units of the policy's action std, and how many
 scan points the obstacles changed. A policy that avoids obstacles from its LiDAR must act
 differently when they are near (a large difference in the near bands); one that ignores the
-obstacles shows the same small difference in every band. A check first recasts the real scan
-through the same path (obstacles kept) and requires it to equal the env's observation.
+obstacles shows the same small difference in every band. At every step a check also recasts
+the real scan through the same path (obstacles kept) and requires it to equal the env's
+observation.
 
 A CPU diagnostic: 4 envs x 250 steps take ~3 min on 2 cores.
 """
@@ -39,7 +40,8 @@ def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
     """For each difficulty in ``levels`` (one compiled program serves them all):
     {"level", "d_obs", "diff", "changed", "alive", "check_max_err"}, per env and step the
     nearest obstacle distance (m), the RMS action difference in units of the action std,
-    the number of scan points that differ, whether the step is alive, and the largest
+    the number of points of the step's scan that the obstacles change (valid in one
+    scan only, or valid in both at other places), whether the step is alive, and the largest
     |recast - observed| of the recast check (must be 0)."""
     from shc import evaluate
     from shc.agents import load_policy
@@ -88,8 +90,9 @@ def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
                                             - ns.obs["lidar"], 0.0)))
             err = jnp.maximum(err, jnp.any(same["lidar_mask"] != ns.obs["lidar_mask"]) * 1e9)
             nobs_cf = dict(ns.obs, **free)
-            changed = jnp.sum((free["lidar_mask"] != ns.obs["lidar_mask"])
-                              | (jnp.linalg.norm(free["lidar"] - ns.obs["lidar"], axis=-1) > 1e-6))
+            m, m_cf = st.obs["lidar_mask"], obs_cf["lidar_mask"]  # this step's two scans
+            moved = jnp.linalg.norm(obs_cf["lidar"] - st.obs["lidar"], axis=-1) > 1e-6
+            changed = jnp.sum((m != m_cf) | (m & m_cf & moved))
             alive = ~done
             diff = jnp.sqrt(jnp.mean(((a - a_cf) / std) ** 2))
             rec = dict(d_obs=st.metrics["d_obs"], diff=diff, alive=alive,

@@ -150,7 +150,7 @@ def test_lidar_sensitivity_counterfactual_is_exact():
         os.path.join(root, "training", "locomotion", "policy"), [0.0, 1.0], envs=1, steps=3)
     assert free["check_max_err"] == 0.0 and full["check_max_err"] == 0.0
     assert np.all(free["changed"] == 0) and np.all(free["diff"] == 0.0)
-    assert full["diff"][0, 0] == 0.0
+    assert full["diff"][0, 0] == 0.0 and full["changed"][0, 0] == 0  # same first scan
     assert np.all(np.isfinite(full["diff"])) and np.all(full["changed"] >= 0)
     rows = lidar_sensitivity.table(full)
     assert [r[0] for r in rows] == [b[2] for b in lidar_sensitivity.BANDS]
