@@ -581,8 +581,7 @@ def test_toy_hazard_jitter_moves_the_disc_per_episode():
     valid = np.asarray(states.obs["lidar_mask"])
     radius = np.linalg.norm(pts - hz[:, None], axis=-1)
     np.testing.assert_allclose(radius[valid], float(params.hazard_radius), atol=1e-5)
-    # an agent placed at its episode's centre is in the hazard; at the fixed centre, not
-    # necessarily (the disc moved)
+    # the cost follows the episode's centre: an agent placed there is in the hazard
     inside = jax.vmap(lambda s: env.step(params, s.replace(pos=s.hazard), jnp.zeros(2)))(states)
     assert np.all(np.asarray(inside.cost[:, 0]) == 1.0)
     fixed = jax.vmap(env.reset, in_axes=(None, 0))(
