@@ -28,7 +28,6 @@ import time
 
 import jax
 import jax.numpy as jnp
-import ml_collections
 import numpy as np
 
 BANDS = ((0.0, 0.6, "unsafe <0.6"), (0.6, 1.2, "uncomf 0.6-1.2"), (1.2, 2.5, "1.2-2.5"),
@@ -43,36 +42,16 @@ def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
     the number of points of the step's scan that the obstacles change (valid in one
     scan only, or valid in both at other places), whether the step is alive, and the largest
     |recast - observed| of the recast check (must be 0)."""
-    from shc import evaluate
-    from shc.agents import load_policy
-    from shc.envs import nav, scenarios
+    from bench.reward_breakdown import check_level, policy_and_env
+    from shc.envs import scenarios
 
     levels = [float(x) for x in levels]
     for level in levels:
-        if not 0.0 <= level <= 1.0:
-            raise ValueError(f"--level must be a curriculum difficulty in [0, 1], got {level}")
-    env_cfg = evaluate.load_env_config(checkpoint)
-    if not env_cfg.lidar.enabled:
+        check_level(level)
+    env, params, policy_fn, pp, carry0, layout_cfg = policy_and_env(checkpoint)
+    if "lidar" not in env.observation_spec:
         raise ValueError(f"{checkpoint} was trained without LiDAR: nothing to probe")
-    env = nav.NavEnv(env_cfg)
-    lidar = env._lidar  # noqa: SLF001 (the env's own LiDAR observation)
-    params = env.default_params()
-    policy_fn, pp, carry0 = load_policy(checkpoint)
     std = np.exp(np.asarray(pp["params"]["log_std"], np.float64))
-    layout_cfg = ml_collections.ConfigDict(env_cfg.layout.to_dict())
-    layout_cfg.joystick_prob = 0.0
-
-    def recast(prev_info, st, keep_obstacles: bool):
-        """The scan of ``st`` (the state after a step from ``prev_info``) cast again,
-        with the step's own key and scan window; obstacles kept or removed."""
-        _, _, _, k_obs = jax.random.split(prev_info.rng, 4)  # as NavEnv.step splits it
-        _, k_obs = jax.random.split(k_obs)  # as NavEnv._observe (its proprio noise first)
-        o = st.info.obstacles
-        if not keep_obstacles:
-            o = o.replace(active=jnp.zeros_like(o.active))
-        info = st.info.replace(lidar_index=prev_info.lidar_index, obstacles=o)
-        lo, _ = lidar.observe(params.lidar, k_obs, st.data, info)
-        return lo
 
     def one(key, level):
         k_layout, key = jax.random.split(key)
@@ -84,11 +63,12 @@ def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
             a, n_carry = policy_fn(pp, carry, st.obs)
             a_cf, n_carry_cf = policy_fn(pp, carry_cf, obs_cf)
             ns = env.step(params, st, a)
-            same = recast(st.info, ns, True)
-            free = recast(st.info, ns, False)
+            o = ns.info.obstacles
+            same = env.recast_lidar(params, st, ns, o)
+            free = env.recast_lidar(params, st, ns, o.replace(active=jnp.zeros_like(o.active)))
             err = jnp.max(jnp.abs(jnp.where(ns.obs["lidar_mask"][:, None], same["lidar"]
                                             - ns.obs["lidar"], 0.0)))
-            err = jnp.maximum(err, jnp.any(same["lidar_mask"] != ns.obs["lidar_mask"]) * 1e9)
+            err = jnp.where(jnp.all(same["lidar_mask"] == ns.obs["lidar_mask"]), err, jnp.inf)
             nobs_cf = dict(ns.obs, **free)
             m, m_cf = st.obs["lidar_mask"], obs_cf["lidar_mask"]  # this step's two scans
             moved = jnp.linalg.norm(obs_cf["lidar"] - st.obs["lidar"], axis=-1) > 1e-6

@@ -28,6 +28,29 @@ import ml_collections
 import numpy as np
 
 
+def check_level(level: float) -> None:
+    """A curriculum difficulty must lie in [0, 1] (``--level``)."""
+    if not 0.0 <= level <= 1.0:
+        raise ValueError(f"--level must be a curriculum difficulty in [0, 1], got {level}")
+
+
+def policy_and_env(checkpoint: str):
+    """``(env, params, policy_fn, policy_params, init_carry, layout_cfg)`` for a CPU probe
+    of ``checkpoint``: the env its own saved config builds with the default (training)
+    params, its deterministic policy, and its training layout config with the joystick
+    episodes left out (goal-directed layouts only)."""
+    from shc import evaluate
+    from shc.agents import load_policy
+    from shc.envs import nav
+
+    env_cfg = evaluate.load_env_config(checkpoint)
+    env = nav.NavEnv(env_cfg)
+    policy_fn, pp, carry0 = load_policy(checkpoint)
+    layout_cfg = ml_collections.ConfigDict(env_cfg.layout.to_dict())
+    layout_cfg.joystick_prob = 0.0
+    return env, env.default_params(), policy_fn, pp, carry0, layout_cfg
+
+
 def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
               level: float | None = None) -> dict:
     """{"alive_steps": [envs], "falls": [envs], "collisions": [envs], "reached": [envs],
@@ -35,17 +58,11 @@ def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
     "positive_part_fixed_dirs"} (m/s^2)} over the alive steps of
     ``envs`` joystick episodes (``level`` None) or training layouts at difficulty ``level``."""
     from shc import evaluate
-    from shc.agents import load_policy
-    from shc.envs import nav, scenarios
+    from shc.envs import scenarios
 
-    if level is not None and not 0.0 <= level <= 1.0:
-        raise ValueError(f"--level must be a curriculum difficulty in [0, 1], got {level}")
-    env_cfg = evaluate.load_env_config(checkpoint)
-    env = nav.NavEnv(env_cfg)
-    params = env.default_params()
-    policy_fn, pp, carry0 = load_policy(checkpoint)
-    layout_cfg = ml_collections.ConfigDict(env_cfg.layout.to_dict())
-    layout_cfg.joystick_prob = 0.0
+    if level is not None:
+        check_level(level)
+    env, params, policy_fn, pp, carry0, layout_cfg = policy_and_env(checkpoint)
 
     def one(key):
         def record(prev, st, alive):

@@ -297,6 +297,21 @@ class NavEnv:
     def curriculum_metrics(self, cur):
         return curriculum_lib.summary(cur)
 
+    # ------------------------------------------------------------------ diagnostics
+    def recast_lidar(self, params: EnvParams, prev: EnvState, state: EnvState,
+                     obstacles: obs_lib.Obstacles) -> dict:
+        """The LiDAR observation of ``state = step(params, prev, action)`` cast again
+        against ``obstacles`` (e.g. ``state.info.obstacles`` with some slots turned off):
+        the step's own pose, scan window, mount and noise key, so with
+        ``state.info.obstacles`` it equals ``state.obs``' scan (bench.lidar_sensitivity)."""
+        if self._lidar is None:
+            raise ValueError("recast_lidar: this env has no LiDAR (env.lidar.enabled=False)")
+        _, _, _, k_obs = _split_step_key(prev.info.rng)
+        _, k_lidar = _split_obs_key(k_obs)
+        info = state.info.replace(lidar_index=prev.info.lidar_index, obstacles=obstacles)
+        lo, _ = self._lidar.observe(params.lidar, k_lidar, state.data, info)
+        return lo
+
     # ------------------------------------------------------------------ physics helpers
     def _sample_sys(self, params: EnvParams, key) -> SysParams:
         ks = jax.random.split(key, 7)
@@ -424,7 +439,7 @@ class NavEnv:
 
     def step(self, params: EnvParams, state: EnvState, action: jax.Array) -> EnvState:
         info = state.info
-        rng, k_push, k_cmd, k_obs = jax.random.split(info.rng, 4)
+        rng, k_push, k_cmd, k_obs = _split_step_key(info.rng)
         mx = self._model(info.sys)
         data = state.data
         # Pushes: a random horizontal base velocity kick every push_interval steps.
@@ -515,7 +530,7 @@ class NavEnv:
                 jnp.full(NU, params.noise_joint_acc), jnp.zeros(NU),
                 jnp.full(3, params.noise_lin_vel), jnp.full(3, params.noise_ang_vel),
                 jnp.full(3, params.noise_gravity), params.noise_height[None], jnp.zeros(3)])
-            k_noise, key = jax.random.split(key)
+            k_noise, key = _split_obs_key(key)
             frame = frame + params.noise_level * scales * jax.random.uniform(
                 k_noise, frame.shape, minval=-1.0, maxval=1.0)
         history = jnp.where(first, jnp.broadcast_to(frame, info.history.shape),
@@ -580,6 +595,16 @@ class NavEnv:
 class _Observed:
     quantities: rewards.StepQuantities
     collision: jax.Array
+
+
+def _split_step_key(rng):
+    """``step``'s keys from the state's rng: (next rng, push, command, observation)."""
+    return jax.random.split(rng, 4)
+
+
+def _split_obs_key(key):
+    """``_observe``'s keys from the step's observation key: (proprio noise, LiDAR)."""
+    return jax.random.split(key)
 
 
 def _event_metrics(*, d_obs, fall, collision, reached, timeout, terminated, finite,
