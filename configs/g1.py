@@ -122,6 +122,10 @@ def _train(**kw) -> ml_collections.ConfigDict:
     t.init_from = ""              # a new run starts from this run's (or checkpoints folder's)
                                   # latest parameters + normalizer (staged training), or
                                   # from a policy export's (its critics only if exported)
+    t.init_continue = False       # with init_from: continue that run (its train-step count,
+                                  # learning rate, Lagrange multipliers, curriculum levels;
+                                  # an export holds them if written with export_critics);
+                                  # Adam's moments and the envs start fresh
     t.num_devices = 0             # devices of the data-parallel mesh (0: all, of all hosts);
                                   # num_envs is global and must divide by num_devices *
                                   # agent.num_minibatches

@@ -251,6 +251,9 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
                                  include_env_state=bool(t.checkpoint_env_state))
     key = jax.random.PRNGKey(int(t.seed))
     init_from = ""  # "<source checkpoints>@<step>" when a new run warm-starts
+    init_continue = bool(t.get("init_continue", False))
+    if init_continue and not str(t.get("init_from", "")):
+        raise ValueError("train.init_continue=True needs train.init_from (the run to continue)")
     if ckpt.latest_step() is not None:
         template = jax.eval_shape(learner.init, key)
         state = ckpt.restore(template, cfg, learner.spec, shardings=learner.state_shardings)
@@ -266,12 +269,20 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
         log(f"initialized {cfg.get('variant', '')} run: {B} envs x {T} steps, "
             f"algo {cfg.agent.algo}, costs {learner.cost_names}")
         if str(t.get("init_from", "")):
-            state, report = ckpt_lib.warm_start(state, str(t.init_from), learner.spec)
+            state, report = ckpt_lib.warm_start(state, str(t.init_from), learner.spec,
+                                                continue_run=init_continue)
             init_from = f"{report['source']}@{report['step']}"
             log(f"parameters and normalizer from {init_from}: {report['copied']} leaves "
                 f"copied, {len(report['fresh'])} kept fresh"
                 + (f" ({', '.join(report['fresh'][:6])}{' ...' if len(report['fresh']) > 6 else ''})"
                    if report["fresh"] else ""))
+            if init_continue:
+                lr = state.opt_state.hyperparams.get("learning_rate") \
+                    if hasattr(state.opt_state, "hyperparams") else None
+                log(f"continuing that run at train step {int(state.train_steps)}"
+                    + ("" if lr is None else f", learning rate {float(lr):.3g}")
+                    + f" ({len(report['continued'])} run leaves: counters, learning rate, "
+                    "Lagrange multipliers, curriculum; Adam's moments and the envs fresh)")
 
     if main_proc:
         close_killed_chunk(workdir, ckpt.latest_step(), log)
@@ -311,7 +322,7 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
                                    if sps_windows else None),
                "peak_mem_gib": None if mem is None else round(mem, 2),
                "stopped_by_signal": stopped_by_signal, "killed": killed,
-               "init_from": init_from}
+               "init_from": init_from, "init_continue": bool(init_from) and init_continue}
         for k in CHUNK_METRICS + tuple(f"rollout/cost/{n}" for n in learner.cost_names):
             v = last_m.get(k)
             rec[k] = round(v, 5) if v is not None and math.isfinite(v) else None
@@ -376,10 +387,15 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
             log(f"received {why}: writing a checkpoint and stopping")
         if last_saved != step:
             save(step)
+    critics = bool(t.get("export_critics", False))  # the run's committed copy: with its
+    # schedule too, so a run can continue from it (train.init_continue); run_leaves
+    # gathers the per-env curriculum, a collective: every process calls it
+    run_state = (ckpt_lib.run_leaves(state)
+                 if critics and bool(t.get("export_policy", True)) else None)
     if bool(t.get("export_policy", True)) and main_proc:
         ckpt_lib.export_policy(os.path.join(workdir, "policy"), state.params, state.normalizer,
-                               cfg, learner.spec, critics=bool(t.get("export_critics", False)),
-                               step=step)
+                               cfg, learner.spec, critics=critics, step=step,
+                               run_state=run_state)
     writer.close()
     if main_proc and step > start_step:
         append_chunk_record(os.path.join(workdir, "chunks.jsonl"),

@@ -138,7 +138,7 @@ def test_warm_start_from_a_policy_export(setup, tmp_path):
     fresh = learner.init(jax.random.PRNGKey(22))
     b, report = ckpt_lib.warm_start(fresh, full, learner.spec)
     assert report == {"source": full, "step": 1, "copied": len(jax.tree.leaves(
-        (a.params, a.normalizer))), "fresh": []}
+        (a.params, a.normalizer))), "fresh": [], "continued": []}
     _leaves_equal(b.params, a.params)
     _leaves_equal(b.normalizer, a.normalizer)
     _leaves_equal(b.opt_state, fresh.opt_state)
@@ -153,6 +153,92 @@ def test_warm_start_from_a_policy_export(setup, tmp_path):
     (tmp_path / "full" / ckpt_lib.POLICY_FILE).write_bytes(b"damaged")
     with pytest.raises(CheckpointError, match="corrupted"):
         ckpt_lib.warm_start(fresh, full, learner.spec)
+
+
+def test_continue_a_run_from_its_export(tmp_path):
+    # The committed copy of a run (an export with critics, written by shc.train) also
+    # holds its schedule: a run started from it with train.init_continue carries on at
+    # its train step, learning rate, Lagrange multipliers and per-env curriculum levels
+    # (the toy's curriculum on: one level for all envs); Adam's moments and the envs
+    # are fresh.
+    from shc import train as train_lib
+    cfg = g1_configs.get_config("toy")
+    with cfg.unlocked():
+        cfg.env.curriculum = True
+        cfg.agent.algo = "ppo_lag"  # multipliers that move
+        cfg.agent.lagrange_init = 0.3
+        cfg.train.num_envs, cfg.train.num_train_steps = 8, 2
+        cfg.train.export_critics = True
+    a = train_lib.train(copy.deepcopy(cfg), str(tmp_path / "one"), log=lambda m: None)
+    export = str(tmp_path / "one" / "policy")
+    with open(os.path.join(export, ckpt_lib.POLICY_META)) as f:
+        meta = json.load(f)
+    assert meta["run_state"] == sorted(ckpt_lib.run_leaves(a))
+    assert ckpt_lib.LEARNING_RATE_LEAF in meta["run_state"] and ".train_steps" in meta["run_state"]
+    assert any(k.startswith(".curriculum") for k in meta["run_state"])
+    level = np.asarray(a.curriculum["level"])
+    cfg2 = copy.deepcopy(cfg)
+    with cfg2.unlocked():
+        cfg2.train.init_from, cfg2.train.init_continue = export, True
+        cfg2.train.num_train_steps = 2  # a continued run is at step 2 already: no step
+        cfg2.train.export_policy = False
+    lines = []
+    b = train_lib.train(cfg2, str(tmp_path / "two"), log=lines.append)
+    assert int(b.train_steps) == 2 and int(b.env_steps) == int(a.env_steps)
+    np.testing.assert_array_equal(np.asarray(b.curriculum["level"]), level)
+    np.testing.assert_array_equal(np.asarray(b.lagrange), np.asarray(a.lagrange))
+    lr = lambda s: float(s.opt_state.hyperparams["learning_rate"])  # noqa: E731
+    assert lr(b) == lr(a)
+    _leaves_equal(b.params, a.params)
+    assert any(x.startswith("continuing that run at train step 2") for x in lines), lines
+    assert not os.path.exists(tmp_path / "two" / "chunks.jsonl")  # no step trained
+    # one more step trains from there; the chunk line says it continued
+    with cfg2.unlocked():
+        cfg2.train.num_train_steps = 3
+    c = train_lib.train(copy.deepcopy(cfg2), str(tmp_path / "three"), log=lambda m: None)
+    assert int(c.train_steps) == 3
+    with open(tmp_path / "three" / "chunks.jsonl") as f:
+        rec = json.loads(f.readline())
+    assert rec["start_step"] == 2 and rec["end_step"] == 3 and rec["init_continue"] is True
+    # shipping drops the schedule with the critics; inference still loads the export
+    from shc.agents.checkpoint import ship_policy
+    shipped = ship_policy(export, str(tmp_path / "shipped"))
+    with open(os.path.join(shipped, ckpt_lib.POLICY_META)) as f:
+        assert "run_state" not in json.load(f)
+    load_policy(export)
+    # warm_start itself: each run leaf comes from the export (values set apart from
+    # any a fresh run or the source could hold by chance)
+    learner = learner_lib.make_learner(ToyEnv(cfg.env), cfg)
+    fresh = learner.init(jax.random.PRNGKey(1))
+    host = jax.device_get(a)
+    rs = dict(ckpt_lib.run_leaves(a), **{
+        ".curriculum['level']": np.float32(0.37), ".train_steps": np.int32(41),
+        ".lagrange": np.float32([0.5, 1.5]), ckpt_lib.LEARNING_RATE_LEAF: np.float32(2e-4)})
+    marked = ckpt_lib.export_policy(str(tmp_path / "marked"), host.params, host.normalizer,
+                                    cfg, learner.spec, critics=True, step=41, run_state=rs)
+    d, report = ckpt_lib.warm_start(fresh, marked, learner.spec, continue_run=True)
+    assert sorted(report["continued"]) == sorted(rs)
+    assert float(d.curriculum["level"]) == np.float32(0.37) and int(d.train_steps) == 41
+    np.testing.assert_array_equal(np.asarray(d.lagrange), np.float32([0.5, 1.5]))
+    assert lr(d) == np.float32(2e-4)
+    _leaves_equal(d.opt_state.inner_state, fresh.opt_state.inner_state)  # Adam: fresh
+    d, report = ckpt_lib.warm_start(fresh, marked, learner.spec)  # a new stage: no
+    assert report["continued"] == [] and int(d.train_steps) == 0
+    # what cannot be continued says why
+    actor_only = ckpt_lib.export_policy(str(tmp_path / "actor"), host.params, host.normalizer,
+                                        cfg, learner.spec)
+    with pytest.raises(CheckpointError, match="no run state to continue"):
+        ckpt_lib.warm_start(fresh, actor_only, learner.spec, continue_run=True)
+    with pytest.raises(CheckpointError, match=r"cannot continue its run: \.lagrange is \[2\]"):
+        ckpt_lib.warm_start(fresh.replace(lagrange=jnp.zeros(3)), export, learner.spec,
+                            continue_run=True)
+    with pytest.raises(ValueError, match="not run leaves"):
+        ckpt_lib.export_policy(str(tmp_path / "bad"), host.params, host.normalizer, cfg,
+                               learner.spec, run_state={".rng": np.zeros(2, np.uint32)})
+    with cfg2.unlocked():
+        cfg2.train.init_from = ""
+    with pytest.raises(ValueError, match="init_continue=True needs train.init_from"):
+        train_lib.train(cfg2, str(tmp_path / "four"), log=lambda m: None)
 
 
 def test_ship_policy_drops_the_critics_of_an_export(setup, tmp_path, capsys):

@@ -39,7 +39,10 @@ Policy export (:func:`export_policy`, :func:`load_policy`): ``policy.msgpack``
 (the actor's params, ``networks.ACTOR_PARAMS``, + normalizer, flax.serialization;
 no critics, so a G1 policy is 3.9 MB, not 6.6 MB) and ``policy.json`` (config + spec),
 each written to a temporary file and renamed into place (by the caller on process
-0 only, see ``shc.train``).
+0 only, see ``shc.train``). An export with the critics may also hold the run's state
+apart from the optimizer's moments and the envs (:func:`run_leaves`: train-step count,
+learning rate, Lagrange multipliers, curriculum), which :func:`warm_start` with
+``continue_run=True`` (``train.init_continue``) carries on from.
 """
 
 from __future__ import annotations
@@ -398,7 +401,29 @@ class Checkpointer:
         return parallel.put(host, shardings(host) if callable(shardings) else shardings)
 
 
-def warm_start(state, source: str, spec: Mapping, step: int | None = None):
+# The TrainState leaves a continued run takes over (warm_start(continue_run=True)): what
+# schedules the training, apart from the optimizer's moments (Adam's mu and nu, twice the
+# parameters' size, are what a policy export leaves out) and the env states.
+LEARNING_RATE_LEAF = ".opt_state.hyperparams['learning_rate']"
+RUN_LEAVES = (".train_steps", ".env_steps", ".lagrange", LEARNING_RATE_LEAF)
+
+
+def _is_run_leaf(key: str) -> bool:
+    return key in RUN_LEAVES or key.startswith(".curriculum")
+
+
+def run_leaves(state) -> dict[str, np.ndarray]:
+    """The leaves of ``state`` (a TrainState) a continued run takes over, as host arrays
+    keyed by leaf path: train-step and env-step counters, the (KL-adaptive) learning
+    rate, the Lagrange multipliers and the env's curriculum state (per-env levels)."""
+    flat = jax.tree_util.tree_flatten_with_path(state)[0]
+    picked = {jax.tree_util.keystr(p): x for p, x in flat
+              if _is_run_leaf(jax.tree_util.keystr(p))}
+    return {k: np.asarray(v) for k, v in parallel.to_host(picked).items()}
+
+
+def warm_start(state, source: str, spec: Mapping, step: int | None = None,
+               continue_run: bool = False):
     """A fresh TrainState whose network parameters and observation normalizer come from
     another run's checkpoint (``train.init_from``): stage 2 of a staged training starts
     from stage 1's policy with its own optimizer, counters, envs and curriculum.
@@ -410,11 +435,20 @@ def warm_start(state, source: str, spec: Mapping, step: int | None = None):
         was written with ``critics=True``; the rest stays fresh).
       spec: the new learner's ``spec``; its observation spec must equal the source's.
       step: the source checkpoint (default: its latest).
+      continue_run: also take over the source run's :data:`RUN_LEAVES` and curriculum
+        (:func:`run_leaves`), so the new run continues it (its step count, learning
+        rate, Lagrange multipliers, per-env curriculum levels) rather than starting a
+        new stage; only Adam's moments, the rng and the envs are fresh. A checkpoint
+        holds them; a policy export holds them when written with ``run_state``
+        (``shc.train`` does so for ``export_critics``).
     Returns: (state, report) where report = {"source", "step", "copied": n,
       "fresh": [paths of parameters kept at their initialization: a layer (the
       leaves of one module, e.g. kernel and bias) is copied only if the source has
-      every one of its leaves with the same path, shape and dtype]}.
-    Raises CheckpointError if the observation specs differ, or if no parameter matches.
+      every one of its leaves with the same path, shape and dtype],
+      "continued": [paths of the run leaves taken over; empty unless continue_run]}.
+    Raises CheckpointError if the observation specs differ, or if no parameter matches;
+    with ``continue_run``, if the source holds no run state or one of its run leaves
+    is missing or differs in shape or dtype (e.g. another ``num_envs``).
     """
     if is_export(source):
         meta, saved = _export_leaves(source, state)
@@ -449,9 +483,23 @@ def warm_start(state, source: str, spec: Mapping, step: int | None = None):
     for (path, x), key in zip(flat, keys):
         m = module(path)
         ok[m] = ok.get(m, True) and matches(key, x)
-    out, copied, fresh = [], 0, []
+    if continue_run and not any(_is_run_leaf(k) for k in saved):
+        raise CheckpointError(
+            f"{where} holds no run state to continue (a policy export holds it only when "
+            "written with its critics by shc.train since run_state was added); warm-start "
+            "it as a new stage instead (train.init_continue=False)")
+    out, copied, fresh, continued = [], 0, [], []
     for (path, x), key in zip(flat, keys):
-        if not key.startswith((".params", ".normalizer")):
+        if continue_run and _is_run_leaf(key):
+            info, cur = saved.get(key, (None, None))[0], _leaf_info(key, x)
+            if info is None or info["shape"] != cur["shape"] or info["dtype"] != cur["dtype"]:
+                there = "missing" if info is None else f"{info['shape']} {info['dtype']}"
+                raise CheckpointError(
+                    f"{where}: cannot continue its run: {key} is {there} there, "
+                    f"{cur['shape']} {cur['dtype']} here (another num_envs or cost set?)")
+            out.append(jax.device_put(jnp.asarray(saved[key][1]), getattr(x, "sharding", None)))
+            continued.append(key)
+        elif not key.startswith((".params", ".normalizer")):
             out.append(x)
         elif ok[module(path)]:
             out.append(jax.device_put(jnp.asarray(saved[key][1]), getattr(x, "sharding", None)))
@@ -462,7 +510,7 @@ def warm_start(state, source: str, spec: Mapping, step: int | None = None):
     if not copied:
         raise CheckpointError(f"{where}: no parameter of this run matches one of the source")
     report = {"source": directory, "step": int(meta.get("step", -1)), "copied": copied,
-              "fresh": fresh}
+              "fresh": fresh, "continued": continued}
     return jax.tree_util.tree_unflatten(treedef, out), report
 
 
@@ -502,6 +550,9 @@ def _export_leaves(path: str, state) -> tuple[dict, dict]:
         tree = restored(state.normalizer, raw["normalizer"])
         if tree is not None:
             add(".normalizer", tree)
+    for key, v in (raw.get("run_state") or {}).items():  # already keyed by leaf path
+        v = np.asarray(v)
+        out[key] = (_leaf_info(key, v), v)
     return meta, out
 
 
@@ -510,24 +561,36 @@ def _export_leaves(path: str, state) -> tuple[dict, dict]:
 
 
 def export_policy(directory: str, params, normalizer, cfg, spec: Mapping,
-                  critics: bool = False, step: int | None = None) -> str:
+                  critics: bool = False, step: int | None = None,
+                  run_state: Mapping[str, Any] | None = None) -> str:
     """Write an inference-only export (actor params + normalizer + config/spec JSON).
 
     ``critics=True`` keeps every parameter (a G1 export grows from 3.9 to 6.6 MB): the
     copy of a training run that :func:`warm_start` continues from when the run's full
     checkpoint (with the optimizer state) is not at hand. ``step``: the train step it
-    was taken at, recorded in the JSON.
+    was taken at, recorded in the JSON. ``run_state``: :func:`run_leaves` of the run's
+    state (counters, learning rate, Lagrange multipliers, curriculum: ~50 KB for 4,096
+    envs), stored in the blob for ``warm_start(continue_run=True)``; the JSON lists
+    their paths under ``run_state``.
     """
     from shc.agents.networks import actor_params
 
     kept = dict(params) if critics else actor_params(params)
-    blob = flax.serialization.to_bytes(
-        parallel.to_host({"params": kept, "normalizer": normalizer}))
+    tree = {"params": kept, "normalizer": normalizer}
+    if run_state:
+        bad = sorted(k for k in run_state if not _is_run_leaf(k))
+        if bad:
+            raise ValueError(f"export_policy: run_state keys {bad} are not run leaves "
+                             f"({RUN_LEAVES} or .curriculum...)")
+        tree["run_state"] = {k: np.asarray(v) for k, v in run_state.items()}
+    blob = flax.serialization.to_bytes(parallel.to_host(tree))
     meta = {"format_version": EXPORT_FORMAT_VERSION, "config": config_to_dict(cfg),
             "spec": json.loads(json.dumps(spec)), "normalizer_keys": sorted(normalizer or {}),
             "includes_critics": bool(critics)}
     if step is not None:
         meta["step"] = int(step)
+    if run_state:
+        meta["run_state"] = sorted(run_state)
     return _write_export(directory, blob, meta)
 
 
@@ -561,8 +624,10 @@ def ship_policy(src: str, dst: str) -> str:
     except Exception as e:  # noqa: BLE001
         raise CheckpointError(f"policy export {src} is corrupted: {e}") from e
     state["params"] = actor_params(state["params"])
+    state.pop("run_state", None)  # inference needs no training schedule
     meta = dict(meta, format_version=EXPORT_FORMAT_VERSION, includes_critics=False,
                 shipped_from=os.fspath(src))
+    meta.pop("run_state", None)
     return _write_export(dst, flax.serialization.msgpack_serialize(state), meta)
 
 
