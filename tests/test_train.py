@@ -224,6 +224,26 @@ def test_continue_a_run_from_its_export(tmp_path):
     _leaves_equal(d.opt_state.inner_state, fresh.opt_state.inner_state)  # Adam: fresh
     d, report = ckpt_lib.warm_start(fresh, marked, learner.spec)  # a new stage: no
     assert report["continued"] == [] and int(d.train_steps) == 0
+    # the G1's curriculum state: its per-env statistics continue, its settings are the
+    # new run's config's (here another step_down)
+    from shc.envs import curriculum as cur_lib
+    c_src, c_new = cur_lib.default_config(), cur_lib.default_config()
+    c_src.init_spread, c_src.step_down, c_new.step_down = 1.0, 0.3, 0.05
+    src = a.replace(curriculum=cur_lib.init(8, c_src))
+    src = src.replace(curriculum=src.curriculum.replace(
+        episodes=jnp.arange(8, dtype=jnp.int32), success_rate=jnp.full(8, 0.25)))
+    g1_like = ckpt_lib.export_policy(str(tmp_path / "g1_like"), host.params, host.normalizer,
+                                     cfg, learner.spec, critics=True,
+                                     run_state=ckpt_lib.run_leaves(src))
+    target = fresh.replace(curriculum=cur_lib.init(8, c_new))
+    d, report = ckpt_lib.warm_start(target, g1_like, learner.spec, continue_run=True)
+    assert {".curriculum.level", ".curriculum.episodes", ".curriculum.success_rate"} \
+        <= set(report["continued"])
+    np.testing.assert_array_equal(np.asarray(d.curriculum.level), np.asarray(src.curriculum.level))
+    assert np.ptp(np.asarray(d.curriculum.level)) == 1.0  # spread over [0, 1], not the fresh 0
+    np.testing.assert_array_equal(np.asarray(d.curriculum.episodes), np.arange(8))
+    np.testing.assert_allclose(np.asarray(d.curriculum.success_rate), 0.25)
+    assert float(d.curriculum.step_down) == np.float32(0.05)  # the config's, not 0.3
     # what cannot be continued says why
     actor_only = ckpt_lib.export_policy(str(tmp_path / "actor"), host.params, host.normalizer,
                                         cfg, learner.spec)

@@ -404,18 +404,24 @@ class Checkpointer:
 # The TrainState leaves a continued run takes over (warm_start(continue_run=True)): what
 # schedules the training, apart from the optimizer's moments (Adam's mu and nu, twice the
 # parameters' size, are what a policy export leaves out) and the env states.
+# Of the curriculum, its per-env statistics (shc.envs.curriculum.CurriculumState's level,
+# episodes, success_rate; the toy's {"level"}), not its settings (step sizes, bounds),
+# which stay the new run's config's.
 LEARNING_RATE_LEAF = ".opt_state.hyperparams['learning_rate']"
 RUN_LEAVES = (".train_steps", ".env_steps", ".lagrange", LEARNING_RATE_LEAF)
+CURRICULUM_STATE_FIELDS = ("level", "episodes", "success_rate")
 
 
 def _is_run_leaf(key: str) -> bool:
-    return key in RUN_LEAVES or key.startswith(".curriculum")
+    return key in RUN_LEAVES or any(
+        key in (f".curriculum.{f}", f".curriculum['{f}']") for f in CURRICULUM_STATE_FIELDS)
 
 
 def run_leaves(state) -> dict[str, np.ndarray]:
     """The leaves of ``state`` (a TrainState) a continued run takes over, as host arrays
     keyed by leaf path: train-step and env-step counters, the (KL-adaptive) learning
-    rate, the Lagrange multipliers and the env's curriculum state (per-env levels)."""
+    rate, the Lagrange multipliers and the curriculum's per-env statistics (levels,
+    episode counts, success rates; not its settings)."""
     flat = jax.tree_util.tree_flatten_with_path(state)[0]
     picked = {jax.tree_util.keystr(p): x for p, x in flat
               if _is_run_leaf(jax.tree_util.keystr(p))}
@@ -581,7 +587,7 @@ def export_policy(directory: str, params, normalizer, cfg, spec: Mapping,
         bad = sorted(k for k in run_state if not _is_run_leaf(k))
         if bad:
             raise ValueError(f"export_policy: run_state keys {bad} are not run leaves "
-                             f"({RUN_LEAVES} or .curriculum...)")
+                             f"({RUN_LEAVES} or .curriculum.{CURRICULUM_STATE_FIELDS})")
         tree["run_state"] = {k: np.asarray(v) for k, v in run_state.items()}
     blob = flax.serialization.to_bytes(parallel.to_host(tree))
     meta = {"format_version": EXPORT_FORMAT_VERSION, "config": config_to_dict(cfg),
