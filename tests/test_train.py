@@ -261,6 +261,28 @@ def test_continue_a_run_from_its_export(tmp_path):
         train_lib.train(cfg2, str(tmp_path / "four"), log=lambda m: None)
 
 
+def test_resume_takes_the_curriculum_settings_from_the_config():
+    # A checkpoint holds the curriculum's settings (step sizes, bounds) as arrays next to
+    # its per-env statistics; on resume the statistics are the checkpoint's and the
+    # settings the config's, so an override such as env.curriculum.step_down applies.
+    from shc.envs import curriculum as cur_lib
+    saved_cfg, cfg = cur_lib.default_config(), cur_lib.default_config()
+    saved_cfg.init_spread, cfg.step_down, cfg.max_level = 1.0, 0.05, 0.8
+    saved = cur_lib.init(6, saved_cfg)
+    saved = saved.replace(episodes=jnp.arange(6, dtype=jnp.int32))
+    merged, changed = ckpt_lib.curriculum_settings_from(saved, cur_lib.init(6, cfg))
+    np.testing.assert_array_equal(np.asarray(merged.level), np.asarray(saved.level))
+    np.testing.assert_array_equal(np.asarray(merged.episodes), np.arange(6))
+    assert float(merged.step_down) == np.float32(0.05) and float(merged.max_level) == np.float32(0.8)
+    assert float(merged.step_up) == np.float32(0.05)  # unchanged setting, same value
+    assert sorted(c[0] for c in changed) == ["max_level", "step_down"]
+    assert dict((c[0], c[1]) for c in changed)["step_down"] == pytest.approx(0.1)
+    merged, changed = ckpt_lib.curriculum_settings_from(saved, cur_lib.init(6, saved_cfg))
+    assert changed == []
+    with pytest.raises(CheckpointError, match="curriculum"):
+        ckpt_lib.curriculum_settings_from(saved, {"level": jnp.zeros(())})
+
+
 def test_ship_policy_drops_the_critics_of_an_export(setup, tmp_path, capsys):
     # policies/<name> is the actor-only copy of a run's export with critics: the same
     # bytes an actor-only export of the same parameters would hold, config and step kept.

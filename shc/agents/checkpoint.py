@@ -417,6 +417,42 @@ def _is_run_leaf(key: str) -> bool:
         key in (f".curriculum.{f}", f".curriculum['{f}']") for f in CURRICULUM_STATE_FIELDS)
 
 
+def _curriculum_field(path) -> str:
+    """The field name of a curriculum leaf path (``.level`` / ``['level']`` -> level)."""
+    last = path[-1]
+    return str(getattr(last, "name", getattr(last, "key", last)))
+
+
+def curriculum_settings_from(cur, fresh):
+    """``cur`` (a restored curriculum state) with its settings -- every leaf but the
+    per-env statistics :data:`CURRICULUM_STATE_FIELDS` -- taken from ``fresh`` (the
+    curriculum the current config builds, ``env.init_curriculum``), so a resumed run
+    uses the config's step sizes and bounds rather than the checkpoint's.
+
+    Returns (merged, changed): ``changed`` lists ``(field, checkpoint value, config
+    value)`` for every setting whose value differs. Raises CheckpointError if the two
+    curricula do not have the same structure.
+    """
+    fc, tc = jax.tree_util.tree_flatten_with_path(cur)
+    ff, tf = jax.tree_util.tree_flatten_with_path(fresh)
+    if tc != tf:
+        raise CheckpointError(f"the checkpoint's curriculum {tc} is not the one the config "
+                              f"builds ({tf})")
+    out, changed = [], []
+    for (path, old), (_, new) in zip(fc, ff):
+        name = _curriculum_field(path)
+        if name in CURRICULUM_STATE_FIELDS:
+            out.append(old)
+            continue
+        # settings are small and replicated: to_host reads them on every process alike
+        was, new = parallel.to_host(old), np.asarray(parallel.to_host(new), dtype=old.dtype)
+        if not np.array_equal(was, new):
+            changed.append((name, was.tolist(), new.tolist()))
+        out.append(parallel.put(new, old.sharding) if hasattr(old, "sharding")
+                   else jnp.asarray(new))
+    return jax.tree_util.tree_unflatten(tc, out), changed
+
+
 def run_leaves(state) -> dict[str, np.ndarray]:
     """The leaves of ``state`` (a TrainState) a continued run takes over, as host arrays
     keyed by leaf path: train-step and env-step counters, the (KL-adaptive) learning
