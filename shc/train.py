@@ -48,6 +48,7 @@ import time
 from typing import Any, Callable
 
 import jax
+import numpy as np
 
 from shc import parallel
 
@@ -222,6 +223,29 @@ def threading_is_main() -> bool:
     return threading.current_thread() is threading.main_thread()
 
 
+def _resumed_learning_rate(state, cfg, log):
+    """The learning rate of a resumed run. The checkpoint holds it (optax's injected
+    hyperparameter): with ``agent.lr_schedule="constant"`` the config's
+    ``agent.learning_rate`` replaces it (an override on resume applies); with the
+    KL-adaptive schedule it is state and continues, which the log says."""
+    hp = getattr(state.opt_state, "hyperparams", None)
+    if not hp or "learning_rate" not in hp:
+        return state
+    old = hp["learning_rate"]
+    was = float(parallel.to_host(old))
+    want = float(cfg.agent.learning_rate)
+    if str(cfg.agent.get("lr_schedule", "constant")) != "constant":
+        log(f"learning rate continues at {was:.3g} (KL-adaptive: agent.learning_rate="
+            f"{want:g} is only where a new run starts)")
+        return state
+    if np.float32(was) == np.float32(want):
+        return state
+    log(f"learning rate from the config: {want:g} (the checkpoint's: {was:g})")
+    new = parallel.put(np.asarray(want, dtype=old.dtype), old.sharding)
+    return state.replace(opt_state=state.opt_state._replace(
+        hyperparams={**hp, "learning_rate": new}))
+
+
 def train(cfg, workdir: str, log: Callable[[str], None] = print):
     """Run (or resume) training in ``workdir``; returns the final TrainState.
 
@@ -271,6 +295,7 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
             state = state.replace(curriculum=cur)
             for name, old, new in changed:
                 log(f"curriculum {name} from the config: {new:.6g} (the checkpoint's: {old:.6g})")
+        state = _resumed_learning_rate(state, cfg, log)
     else:
         state = learner.init(key)
         log(f"initialized {cfg.get('variant', '')} run: {B} envs x {T} steps, "

@@ -283,6 +283,32 @@ def test_resume_takes_the_curriculum_settings_from_the_config():
         ckpt_lib.curriculum_settings_from(saved, {"level": jnp.zeros(())})
 
 
+def test_resume_takes_a_constant_learning_rate_from_the_config(tmp_path):
+    # optax holds the learning rate in the checkpointed optimizer state: on resume with
+    # the constant schedule an agent.learning_rate override applies (and says so); the
+    # KL-adaptive rate is state and continues (the log says that too).
+    from shc import train as train_lib
+    cfg = g1_configs.get_config("toy")
+    with cfg.unlocked():
+        cfg.train.num_envs, cfg.train.num_train_steps = 8, 1
+        cfg.train.export_policy = False
+    train_lib.train(copy.deepcopy(cfg), str(tmp_path / "run"), log=lambda m: None)
+    lr = lambda s: float(s.opt_state.hyperparams["learning_rate"])  # noqa: E731
+    with cfg.unlocked():
+        cfg.train.num_train_steps = 2
+        cfg.agent.learning_rate = 1e-3  # the toy's: 3e-3
+    lines = []
+    s = train_lib.train(copy.deepcopy(cfg), str(tmp_path / "run"), log=lines.append)
+    assert int(s.train_steps) == 2 and lr(s) == np.float32(1e-3)
+    assert "learning rate from the config: 0.001 (the checkpoint's: 0.003)" in lines, lines
+    with cfg.unlocked():
+        cfg.train.num_train_steps = 3
+        cfg.agent.lr_schedule = "adaptive"
+    lines = []
+    s = train_lib.train(copy.deepcopy(cfg), str(tmp_path / "run"), log=lines.append)
+    assert any(x.startswith("learning rate continues at") for x in lines), lines
+
+
 def test_ship_policy_drops_the_critics_of_an_export(setup, tmp_path, capsys):
     # policies/<name> is the actor-only copy of a run's export with critics: the same
     # bytes an actor-only export of the same parameters would hold, config and step kept.
