@@ -224,10 +224,11 @@ def threading_is_main() -> bool:
 
 
 def _resumed_learning_rate(state, cfg, log):
-    """The learning rate of a resumed run. The checkpoint holds it (optax's injected
-    hyperparameter): with ``agent.lr_schedule="constant"`` the config's
-    ``agent.learning_rate`` replaces it (an override on resume applies); with the
-    KL-adaptive schedule it is state and continues, which the log says."""
+    """The learning rate of a resumed or continued run. The checkpoint (or the export's
+    run state) holds it (optax's injected hyperparameter): with
+    ``agent.lr_schedule="constant"`` the config's ``agent.learning_rate`` replaces it
+    (an override on resume applies); with the KL-adaptive schedule it is state and
+    continues, which the log says."""
     hp = getattr(state.opt_state, "hyperparams", None)
     if not hp or "learning_rate" not in hp:
         return state
@@ -309,12 +310,11 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
                 + (f" ({', '.join(report['fresh'][:6])}{' ...' if len(report['fresh']) > 6 else ''})"
                    if report["fresh"] else ""))
             if init_continue:
-                lr = state.opt_state.hyperparams.get("learning_rate") \
-                    if hasattr(state.opt_state, "hyperparams") else None
-                log(f"continuing that run at train step {int(state.train_steps)}"
-                    + ("" if lr is None else f", learning rate {float(lr):.3g}")
-                    + f" ({len(report['continued'])} run leaves: counters, learning rate, "
-                    "Lagrange multipliers, curriculum; Adam's moments and the envs fresh)")
+                log(f"continuing that run at train step {int(state.train_steps)} "
+                    f"({len(report['continued'])} run leaves: counters, learning rate, "
+                    "Lagrange multipliers, curriculum statistics; Adam's moments and the "
+                    "envs fresh)")
+                state = _resumed_learning_rate(state, cfg, log)  # as on an exact resume
 
     if main_proc:
         close_killed_chunk(workdir, ckpt.latest_step(), log)

@@ -257,6 +257,20 @@ def test_continue_a_run_from_its_export(tmp_path):
                                learner.spec, run_state={".rng": np.zeros(2, np.uint32)})
     with cfg2.unlocked():
         cfg2.train.init_from = ""
+    # through the trainer, a constant rate is the config's, as on an exact resume; a
+    # KL-adaptive one continues from the export (here the marked 2e-4)
+    with cfg2.unlocked():
+        cfg2.train.init_from, cfg2.train.num_train_steps = marked, 41
+    lines = []
+    e = train_lib.train(copy.deepcopy(cfg2), str(tmp_path / "five"), log=lines.append)
+    assert int(e.train_steps) == 41 and lr(e) == np.float32(cfg.agent.learning_rate)
+    assert any(x.startswith("learning rate from the config") for x in lines), lines
+    with cfg2.unlocked():
+        cfg2.agent.lr_schedule = "adaptive"
+    e = train_lib.train(copy.deepcopy(cfg2), str(tmp_path / "six"), log=lines.append)
+    assert lr(e) == np.float32(2e-4)
+    with cfg2.unlocked():
+        cfg2.train.init_from = ""
     with pytest.raises(ValueError, match="init_continue=True needs train.init_from"):
         train_lib.train(cfg2, str(tmp_path / "four"), log=lambda m: None)
 
