@@ -289,13 +289,6 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
                 "has no env state)")
         else:
             log(f"resumed from step {int(state.train_steps)}")
-        if hasattr(env, "init_curriculum") and jax.tree.leaves(state.curriculum):
-            # the checkpoint holds the curriculum's settings too; the config's apply
-            cur, changed = ckpt_lib.curriculum_settings_from(state.curriculum,
-                                                             env.init_curriculum(B))
-            state = state.replace(curriculum=cur)
-            for name, old, new in changed:
-                log(f"curriculum {name} from the config: {new:.6g} (the checkpoint's: {old:.6g})")
         state = _resumed_learning_rate(state, cfg, log)
     else:
         state = learner.init(key)

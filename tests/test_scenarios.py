@@ -1,5 +1,7 @@
 """Evaluation scenarios and the training curriculum (no MJX physics)."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -193,7 +195,7 @@ def test_curriculum_rises_with_success_and_falls_with_failure():
     done = jnp.array([1.0, 1.0, 1.0, 0.0])
     succ = jnp.array([1.0, 0.0, 0.0, 1.0])  # env 3 is not done: ignored
     fail = jnp.array([0.0, 1.0, 0.0, 1.0])
-    upd = jax.jit(curriculum.update)
+    upd = jax.jit(functools.partial(curriculum.update, cfg=cfg))
     s1 = upd(s, done, succ, fail)
     np.testing.assert_allclose(curriculum.levels(s1),
                                [0.5 + cfg.step_up, 0.5 - cfg.step_down, 0.5, 0.5], atol=1e-6)

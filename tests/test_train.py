@@ -224,11 +224,11 @@ def test_continue_a_run_from_its_export(tmp_path):
     _leaves_equal(d.opt_state.inner_state, fresh.opt_state.inner_state)  # Adam: fresh
     d, report = ckpt_lib.warm_start(fresh, marked, learner.spec)  # a new stage: no
     assert report["continued"] == [] and int(d.train_steps) == 0
-    # the G1's curriculum state: its per-env statistics continue, its settings are the
-    # new run's config's (here another step_down)
+    # the G1's curriculum state: its per-env statistics continue (its settings are not
+    # state: the new run's config gives them)
     from shc.envs import curriculum as cur_lib
     c_src, c_new = cur_lib.default_config(), cur_lib.default_config()
-    c_src.init_spread, c_src.step_down, c_new.step_down = 1.0, 0.3, 0.05
+    c_src.init_spread = 1.0
     src = a.replace(curriculum=cur_lib.init(8, c_src))
     src = src.replace(curriculum=src.curriculum.replace(
         episodes=jnp.arange(8, dtype=jnp.int32), success_rate=jnp.full(8, 0.25)))
@@ -237,13 +237,12 @@ def test_continue_a_run_from_its_export(tmp_path):
                                      run_state=ckpt_lib.run_leaves(src))
     target = fresh.replace(curriculum=cur_lib.init(8, c_new))
     d, report = ckpt_lib.warm_start(target, g1_like, learner.spec, continue_run=True)
-    assert {".curriculum.level", ".curriculum.episodes", ".curriculum.success_rate"} \
-        <= set(report["continued"])
+    assert {k for k in report["continued"] if k.startswith(".curriculum")} == {
+        ".curriculum.level", ".curriculum.episodes", ".curriculum.success_rate"}
     np.testing.assert_array_equal(np.asarray(d.curriculum.level), np.asarray(src.curriculum.level))
     assert np.ptp(np.asarray(d.curriculum.level)) == 1.0  # spread over [0, 1], not the fresh 0
     np.testing.assert_array_equal(np.asarray(d.curriculum.episodes), np.arange(8))
     np.testing.assert_allclose(np.asarray(d.curriculum.success_rate), 0.25)
-    assert float(d.curriculum.step_down) == np.float32(0.05)  # the config's, not 0.3
     # what cannot be continued says why
     actor_only = ckpt_lib.export_policy(str(tmp_path / "actor"), host.params, host.normalizer,
                                         cfg, learner.spec)
@@ -276,25 +275,25 @@ def test_continue_a_run_from_its_export(tmp_path):
 
 
 def test_resume_takes_the_curriculum_settings_from_the_config():
-    # A checkpoint holds the curriculum's settings (step sizes, bounds) as arrays next to
-    # its per-env statistics; on resume the statistics are the checkpoint's and the
-    # settings the config's, so an override such as env.curriculum.step_down applies.
+    # The curriculum state (what a checkpoint holds) is its per-env statistics only; the
+    # settings (step sizes, bounds) come from the config at every update, so a run
+    # resumed with an override such as env.curriculum.step_down follows it.
+    import dataclasses
+
     from shc.envs import curriculum as cur_lib
     saved_cfg, cfg = cur_lib.default_config(), cur_lib.default_config()
     saved_cfg.init_spread, cfg.step_down, cfg.max_level = 1.0, 0.05, 0.8
-    saved = cur_lib.init(6, saved_cfg)
+    saved = cur_lib.init(6, saved_cfg)  # levels 0, 0.2, ..., 1
     saved = saved.replace(episodes=jnp.arange(6, dtype=jnp.int32))
-    merged, changed = ckpt_lib.curriculum_settings_from(saved, cur_lib.init(6, cfg))
-    np.testing.assert_array_equal(np.asarray(merged.level), np.asarray(saved.level))
-    np.testing.assert_array_equal(np.asarray(merged.episodes), np.arange(6))
-    assert float(merged.step_down) == np.float32(0.05) and float(merged.max_level) == np.float32(0.8)
-    assert float(merged.step_up) == np.float32(0.05)  # unchanged setting, same value
-    assert sorted(c[0] for c in changed) == ["max_level", "step_down"]
-    assert dict((c[0], c[1]) for c in changed)["step_down"] == pytest.approx(0.1)
-    merged, changed = ckpt_lib.curriculum_settings_from(saved, cur_lib.init(6, saved_cfg))
-    assert changed == []
-    with pytest.raises(CheckpointError, match="curriculum"):
-        ckpt_lib.curriculum_settings_from(saved, {"level": jnp.zeros(())})
+    assert [f.name for f in dataclasses.fields(saved)] == ["level", "episodes", "success_rate"]
+    done = jnp.ones(6)
+    success = jnp.array([1.0, 0, 0, 1, 0, 1])
+    failure = 1.0 - success
+    new = cur_lib.update(saved, done, success, failure, cfg)
+    was = np.asarray(saved.level)
+    want = np.clip(np.where(np.asarray(success) > 0, was + cfg.step_up, was - 0.05), 0.0, 0.8)
+    np.testing.assert_allclose(np.asarray(new.level), want, atol=1e-6)  # 0.05 down, 0.8 cap
+    np.testing.assert_array_equal(np.asarray(new.episodes), np.arange(6) + 1)
 
 
 def test_resume_takes_a_constant_learning_rate_from_the_config(tmp_path):

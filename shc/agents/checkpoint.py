@@ -404,60 +404,20 @@ class Checkpointer:
 # The TrainState leaves a continued run takes over (warm_start(continue_run=True)): what
 # schedules the training, apart from the optimizer's moments (Adam's mu and nu, twice the
 # parameters' size, are what a policy export leaves out) and the env states.
-# Of the curriculum, its per-env statistics (shc.envs.curriculum.CurriculumState's level,
-# episodes, success_rate; the toy's {"level"}), not its settings (step sizes, bounds),
-# which stay the new run's config's.
 LEARNING_RATE_LEAF = ".opt_state.hyperparams['learning_rate']"
 RUN_LEAVES = (".train_steps", ".env_steps", ".lagrange", LEARNING_RATE_LEAF)
-CURRICULUM_STATE_FIELDS = ("level", "episodes", "success_rate")
 
 
 def _is_run_leaf(key: str) -> bool:
-    return key in RUN_LEAVES or any(
-        key in (f".curriculum.{f}", f".curriculum['{f}']") for f in CURRICULUM_STATE_FIELDS)
-
-
-def _curriculum_field(path) -> str:
-    """The field name of a curriculum leaf path (``.level`` / ``['level']`` -> level)."""
-    last = path[-1]
-    return str(getattr(last, "name", getattr(last, "key", last)))
-
-
-def curriculum_settings_from(cur, fresh):
-    """``cur`` (a restored curriculum state) with its settings -- every leaf but the
-    per-env statistics :data:`CURRICULUM_STATE_FIELDS` -- taken from ``fresh`` (the
-    curriculum the current config builds, ``env.init_curriculum``), so a resumed run
-    uses the config's step sizes and bounds rather than the checkpoint's.
-
-    Returns (merged, changed): ``changed`` lists ``(field, checkpoint value, config
-    value)`` for every setting whose value differs. Raises CheckpointError if the two
-    curricula do not have the same structure.
-    """
-    fc, tc = jax.tree_util.tree_flatten_with_path(cur)
-    ff, tf = jax.tree_util.tree_flatten_with_path(fresh)
-    if tc != tf:
-        raise CheckpointError(f"the checkpoint's curriculum {tc} is not the one the config "
-                              f"builds ({tf})")
-    out, changed = [], []
-    for (path, old), (_, new) in zip(fc, ff):
-        name = _curriculum_field(path)
-        if name in CURRICULUM_STATE_FIELDS:
-            out.append(old)
-            continue
-        # settings are small and replicated: to_host reads them on every process alike
-        was, new = parallel.to_host(old), np.asarray(parallel.to_host(new), dtype=old.dtype)
-        if not np.array_equal(was, new):
-            changed.append((name, was.tolist(), new.tolist()))
-        out.append(parallel.put(new, old.sharding) if hasattr(old, "sharding")
-                   else jnp.asarray(new))
-    return jax.tree_util.tree_unflatten(tc, out), changed
+    # the curriculum state holds per-env statistics only (its settings are the config's)
+    return key in RUN_LEAVES or key.startswith(".curriculum")
 
 
 def run_leaves(state) -> dict[str, np.ndarray]:
     """The leaves of ``state`` (a TrainState) a continued run takes over, as host arrays
     keyed by leaf path: train-step and env-step counters, the (KL-adaptive) learning
-    rate, the Lagrange multipliers and the curriculum's per-env statistics (levels,
-    episode counts, success rates; not its settings)."""
+    rate, the Lagrange multipliers and the curriculum state (per-env levels, episode
+    counts, success rates)."""
     flat = jax.tree_util.tree_flatten_with_path(state)[0]
     picked = {jax.tree_util.keystr(p): x for p, x in flat
               if _is_run_leaf(jax.tree_util.keystr(p))}
@@ -530,21 +490,24 @@ def warm_start(state, source: str, spec: Mapping, step: int | None = None,
             f"{where} holds no run state to continue (a policy export holds it only when "
             "written with its critics by shc.train since run_state was added); warm-start "
             "it as a new stage instead (train.init_continue=False)")
+    def take(key, x):  # the source's value, placed like the leaf it replaces
+        return jax.device_put(jnp.asarray(saved[key][1]), getattr(x, "sharding", None))
+
     out, copied, fresh, continued = [], 0, [], []
     for (path, x), key in zip(flat, keys):
         if continue_run and _is_run_leaf(key):
-            info, cur = saved.get(key, (None, None))[0], _leaf_info(key, x)
-            if info is None or info["shape"] != cur["shape"] or info["dtype"] != cur["dtype"]:
+            if not matches(key, x):
+                info, cur = saved.get(key, (None, None))[0], _leaf_info(key, x)
                 there = "missing" if info is None else f"{info['shape']} {info['dtype']}"
                 raise CheckpointError(
                     f"{where}: cannot continue its run: {key} is {there} there, "
                     f"{cur['shape']} {cur['dtype']} here (another num_envs or cost set?)")
-            out.append(jax.device_put(jnp.asarray(saved[key][1]), getattr(x, "sharding", None)))
+            out.append(take(key, x))
             continued.append(key)
         elif not key.startswith((".params", ".normalizer")):
             out.append(x)
         elif ok[module(path)]:
-            out.append(jax.device_put(jnp.asarray(saved[key][1]), getattr(x, "sharding", None)))
+            out.append(take(key, x))
             copied += 1
         else:
             out.append(x)
@@ -623,7 +586,7 @@ def export_policy(directory: str, params, normalizer, cfg, spec: Mapping,
         bad = sorted(k for k in run_state if not _is_run_leaf(k))
         if bad:
             raise ValueError(f"export_policy: run_state keys {bad} are not run leaves "
-                             f"({RUN_LEAVES} or .curriculum.{CURRICULUM_STATE_FIELDS})")
+                             f"({RUN_LEAVES} or .curriculum...)")
         tree["run_state"] = {k: np.asarray(v) for k, v in run_state.items()}
     blob = flax.serialization.to_bytes(parallel.to_host(tree))
     meta = {"format_version": EXPORT_FORMAT_VERSION, "config": config_to_dict(cfg),

@@ -17,15 +17,18 @@ over the levels the policy can just handle.
 
 Usage with the learner (per-env difficulty by vmapping ``params.difficulty``)::
 
-    cur = curriculum.init(num_envs, curriculum.default_config())
+    cfg = curriculum.default_config()
+    cur = curriculum.init(num_envs, cfg)
     p = curriculum.apply(env_params, cur)             # difficulty f32 [num_envs]
     axes = curriculum.params_axes(p)                  # vmap in_axes for p
     states = jax.vmap(env.reset, in_axes=(axes, 0))(p, keys)
     ...
     cur = curriculum.update(cur, state.done, state.metrics["success"],
-                            jnp.maximum(state.metrics["collision"], state.metrics["fall"]))
+                            jnp.maximum(state.metrics["collision"], state.metrics["fall"]), cfg)
 
-All functions are pure and jittable; the state is a flax struct (checkpointable).
+All functions are pure and jittable; the state is a flax struct (checkpointable) of the
+per-env statistics only, and the settings always come from ``cfg``, so a run resumed with
+another ``env.curriculum.step_down`` (say) uses it.
 """
 
 from __future__ import annotations
@@ -51,46 +54,43 @@ def default_config() -> ml_collections.ConfigDict:
 
 @struct.dataclass
 class CurriculumState:
+    """The per-env statistics only: the settings (step sizes, bounds, ``ema``) are the
+    config's, passed to :func:`update`, so a resumed run follows its own config."""
     level: jax.Array  # f32 [num_envs] difficulty in [min_level, max_level]
     episodes: jax.Array  # i32 [num_envs] finished episodes
     success_rate: jax.Array  # f32 [num_envs] EMA of episode success (statistic only)
-    step_up: jax.Array  # f32 [] (config values as arrays: the state is self-contained)
-    step_down: jax.Array
-    step_timeout: jax.Array
-    min_level: jax.Array
-    max_level: jax.Array
-    ema: jax.Array
 
 
 def init(num_envs: int, cfg: ml_collections.ConfigDict | None = None) -> CurriculumState:
     """Initial state for ``num_envs`` envs."""
     cfg = default_config() if cfg is None else cfg
-    f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     spread = jnp.linspace(0.0, 1.0, num_envs) if num_envs > 1 else jnp.zeros((num_envs,))
     level = jnp.clip(cfg.init_level + cfg.init_spread * spread, cfg.min_level, cfg.max_level)
     return CurriculumState(
         level=level.astype(jnp.float32), episodes=jnp.zeros((num_envs,), jnp.int32),
-        success_rate=jnp.zeros((num_envs,), jnp.float32), step_up=f(cfg.step_up),
-        step_down=f(cfg.step_down), step_timeout=f(cfg.step_timeout),
-        min_level=f(cfg.min_level), max_level=f(cfg.max_level), ema=f(cfg.ema))
+        success_rate=jnp.zeros((num_envs,), jnp.float32))
 
 
-def update(state: CurriculumState, done, success, failure) -> CurriculumState:
+def update(state: CurriculumState, done, success, failure,
+           cfg: ml_collections.ConfigDict) -> CurriculumState:
     """Moves the level of every env whose episode ended this step.
 
     Args:
       done, success, failure: [num_envs] (bool or 0/1 floats) from the env step:
         ``state.done``, ``metrics['success']`` and collision-or-fall. Success wins if
         both are set (the env never sets both).
+      cfg: the curriculum settings (:func:`default_config`; Python numbers, constants
+        of the compiled step).
     """
     d = jnp.asarray(done) > 0
     s = d & (jnp.asarray(success) > 0)
     f = d & ~s & (jnp.asarray(failure) > 0)
     other = d & ~s & ~f
-    delta = (jnp.where(s, state.step_up, 0.0) - jnp.where(f, state.step_down, 0.0)
-             + jnp.where(other, state.step_timeout, 0.0))
-    level = jnp.clip(state.level + delta, state.min_level, state.max_level)
-    rate = jnp.where(d, (1 - state.ema) * state.success_rate + state.ema * s, state.success_rate)
+    delta = (jnp.where(s, float(cfg.step_up), 0.0) - jnp.where(f, float(cfg.step_down), 0.0)
+             + jnp.where(other, float(cfg.step_timeout), 0.0))
+    level = jnp.clip(state.level + delta, float(cfg.min_level), float(cfg.max_level))
+    ema = float(cfg.ema)
+    rate = jnp.where(d, (1 - ema) * state.success_rate + ema * s, state.success_rate)
     return state.replace(level=level.astype(jnp.float32), episodes=state.episodes + d,
                          success_rate=rate.astype(jnp.float32))
 

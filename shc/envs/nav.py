@@ -289,7 +289,7 @@ class NavEnv:
         failure = jnp.maximum(metrics["collision"], metrics["fall"])
 
         def body(c, x):
-            return curriculum_lib.update(c, *x), None
+            return curriculum_lib.update(c, *x, self.cfg.curriculum), None
 
         cur, _ = jax.lax.scan(body, cur, (done, metrics["success"], failure))
         return cur
