@@ -86,6 +86,39 @@ def test_clearance_check_detects_a_blocked_course():
     assert not scenarios.free_path_exists(lay.replace(obstacles=o), radius=0.4)
 
 
+
+def test_layout_feasibility_counts_blocked_layouts():
+    """bench.layout_feasibility's shares against layouts whose answer is known: a narrow
+    course as generated (passable for a 0.4 m disc, as the test above asserts) and the
+    same course with its exit walled off (not passable), so one of two is free; an
+    obstacle-free level-0 training batch is always free; and the level-1 batch's active
+    counts are the generator's own."""
+    from bench import layout_feasibility as lf
+
+    lay = scenarios.make_layout("narrow", jax.random.PRNGKey(3))
+    o = lay.obstacles
+    i = int(np.flatnonzero(np.asarray(o.kind) == obs_lib.BOX)[4])
+    g = np.asarray(lay.goal)
+    blocked = lay.replace(obstacles=o.replace(
+        pos=o.pos.at[i].set(jnp.array([g[0] - 0.8, g[1], 0.8])),
+        size=o.size.at[i].set(jnp.array([0.1, 6.0, 0.8])), yaw=o.yaw.at[i].set(0.0),
+        active=o.active.at[i].set(True)))
+    pair = jax.device_get(jax.tree.map(lambda a, b: jnp.stack([a, b]), lay, blocked))
+    row = lf.passability(pair, [0.4])
+    assert row["layouts"] == 2 and row["free"] == {"0.4": 0.5}
+    assert row["active_mean"] == pytest.approx(np.asarray(pair.obstacles.active).sum(-1).mean())
+
+    row0 = lf.passability(lf.goal_layouts(0.0, 3, seed=0), [0.3, 0.8])
+    assert row0["active_mean"] == 0 and row0["free"] == {"0.3": 1.0, "0.8": 1.0}
+    b1 = lf.goal_layouts(1.0, 3, seed=0)
+    assert not np.asarray(b1.joystick).any()
+    most = int(np.asarray(b1.obstacles.active).sum(-1).max())
+    assert most > 0 and lf.passability(b1, [0.4])["active_max"] == most
+    with pytest.raises(ValueError, match=r"--levels must be curriculum difficulties"):
+        lf.check_levels([0.5, 1.5])
+    with pytest.raises(ValueError, match=r"--radii must be positive"):
+        lf.check_radii([0.0])
+
 @jax.jit
 def _start_goal_clear(batch):
     o = batch.obstacles
