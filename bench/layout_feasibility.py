@@ -1,7 +1,8 @@
 """How passable the training curriculum's obstacle layouts are, level by level.
 
     python -m bench.layout_feasibility [--levels 0.25,0.5,0.75,1] [--layouts 200]
-        [--radii 0.3,0.4,0.8] [--seed 0] [--scenarios] [--json OUT.json]
+        [--radii 0.3,0.4,0.8] [--seed 0] [--scenarios] [--lane-half-width W]
+        [--json OUT.json]
 
 For each curriculum level it samples ``--layouts`` goal-directed training layouts
 (``scenarios.training_layout`` with the default ``env.layout`` config, joystick episodes
@@ -14,6 +15,8 @@ check (tests/test_scenarios.py); 0.8 m is ``d_safe``, the distance at which the
 ``distance`` cost and the CBF's ``h_D`` turn on, so the 0.8 m column is the share of
 layouts in which a policy can reach the goal without paying them at all. With
 ``--scenarios`` the same columns for the evaluation scenarios' trial layouts (seed 0).
+``--lane-half-width W`` samples the training layouts with ``env.layout.lane_half_width =
+W`` (a lane kept free of the static obstacles; walking people still cross it).
 
 Host-side numpy/scipy around one jitted distance program: ~0.1-0.3 s a layout on a
 2-core CPU. It says what the curriculum asks for at each level, not what a policy does.
@@ -93,6 +96,9 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--scenarios", action="store_true",
                     help="also the evaluation scenarios' trial layouts (seed 0)")
+    ap.add_argument("--lane-half-width", type=float, default=None,
+                    help="env.layout.lane_half_width of the training layouts (default: "
+                         "the config's, 0 = no lane)")
     ap.add_argument("--json", default="", help="write the rows to this file")
     a = ap.parse_args(argv)
     levels, radii = _floats(a.levels, "levels"), _floats(a.radii, "radii")
@@ -101,6 +107,11 @@ def main(argv=None):
     if a.layouts < 1:
         raise ValueError(f"--layouts must be at least 1, got {a.layouts}")
 
+    cfg = scenarios.default_training_config()
+    if a.lane_half_width is not None:
+        if a.lane_half_width < 0:
+            raise ValueError(f"--lane-half-width must be >= 0, got {a.lane_half_width}")
+        cfg.lane_half_width = a.lane_half_width
     rows = []
     head = f"{'layouts':<22}{'n':>5}{'active':>8}{'max':>5}" + "".join(
         f"{'free r=' + format(r, 'g'):>12}" for r in radii)
@@ -113,7 +124,8 @@ def main(argv=None):
               + "".join(f"{row['free'][format(r, 'g')]:>12.2f}" for r in radii), flush=True)
 
     for lv in levels:
-        show(f"training level {lv:g}", passability(goal_layouts(lv, a.layouts, a.seed), radii))
+        show(f"training level {lv:g}", passability(goal_layouts(lv, a.layouts, a.seed, cfg),
+                                                   radii))
     if a.scenarios:
         for name in scenarios.SCENARIOS:
             keys = scenarios.trial_keys(name, 0, 30 if name != "ablation" else 10)
@@ -122,7 +134,8 @@ def main(argv=None):
     print(f"({time.time() - t0:.0f} s)")
     if a.json:
         with open(a.json, "w") as f:
-            json.dump({"seed": a.seed, "radii": radii, "rows": rows}, f, indent=1)
+            json.dump({"seed": a.seed, "radii": radii,
+                       "lane_half_width": float(cfg.lane_half_width), "rows": rows}, f, indent=1)
 
 
 if __name__ == "__main__":

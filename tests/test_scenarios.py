@@ -119,6 +119,41 @@ def test_layout_feasibility_counts_blocked_layouts():
     with pytest.raises(ValueError, match=r"--radii must be positive"):
         lf.check_radii([0.0])
 
+
+def test_training_lane_keeps_a_way_through_the_static_obstacles():
+    """``env.layout.lane_half_width`` > 0: every level-1 layout of static obstacles lets a
+    0.4 m disc through (several do not without the lane, same keys), the walking people
+    are exactly those drawn without it, and the other slots' draws are kept (the lane
+    only moves or drops static slots)."""
+    from bench import layout_feasibility as lf
+
+    base = scenarios.default_training_config()
+    assert base.lane_half_width == 0.0  # off by default: the training distribution as before
+    static = base.copy_and_resolve_references()
+    static.dynamic_prob = 0.0
+    lane = static.copy_and_resolve_references()
+    lane.lane_half_width = 0.5
+    n = 30
+    without, with_lane = lf.goal_layouts(1.0, n, 0, static), lf.goal_layouts(1.0, n, 0, lane)
+    blocked = [i for i in range(n) if not scenarios.free_path_exists(_one(without, i), 0.4)]
+    assert blocked  # the check below is not vacuous for these keys
+    assert all(scenarios.free_path_exists(_one(with_lane, i), 0.4) for i in range(n))
+    for x, y in ((without.goal, with_lane.goal), (without.start, with_lane.start),
+                 (without.obstacles.size, with_lane.obstacles.size)):
+        np.testing.assert_array_equal(x, y)
+
+    people = base.copy_and_resolve_references()
+    people.dynamic_prob = 1.0
+    people_lane = people.copy_and_resolve_references()
+    people_lane.lane_half_width = 0.5
+    a, b = lf.goal_layouts(1.0, 8, 1, people), lf.goal_layouts(1.0, 8, 1, people_lane)
+    moving = np.linalg.norm(np.asarray(a.obstacles.vel), axis=-1) > 0
+    assert moving.any()
+    np.testing.assert_array_equal(np.asarray(a.obstacles.pos)[moving],
+                                  np.asarray(b.obstacles.pos)[moving])
+    np.testing.assert_array_equal(np.asarray(a.obstacles.active)[moving],
+                                  np.asarray(b.obstacles.active)[moving])
+
 @jax.jit
 def _start_goal_clear(batch):
     o = batch.obstacles

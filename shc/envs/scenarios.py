@@ -52,6 +52,13 @@ def default_training_config() -> ml_collections.ConfigDict:
     c.human_speed = (0.4, 1.2)
     c.dynamic_prob = 0.6
     c.suspended_prob = 0.25
+    # > 0: keep a random lane from start to goal (two waypoints at 1/3 and 2/3 of the way,
+    # up to lane_lateral m off the straight line) free of the static obstacles, each
+    # pushed lane_half_width m (plus its footprint radius) off it or dropped, as the
+    # cluttered course does; walking people are left as drawn. 0 (default): no lane, so
+    # some dense layouts have no way through (bench.layout_feasibility, training/README).
+    c.lane_half_width = 0.0
+    c.lane_lateral = 1.0
     return c
 
 
@@ -113,6 +120,16 @@ def random_obstacles(key, slot_kinds, start_xy, goal_xy, cfg, difficulty):
 
     active = jax.random.bernoulli(jax.random.fold_in(key, 2),
                                   cfg.fill_prob * jnp.clip(difficulty, 0.0, 1.0), (k,))
+    if float(cfg.lane_half_width) > 0:  # a config constant: the program has it or not
+        kl, ks_ = jax.random.split(jax.random.fold_in(key, 3))
+        off = _u(kl, -float(cfg.lane_lateral), float(cfg.lane_lateral), (2,))
+        lane = jnp.stack([start_xy, start_xy + length / 3 * along + off[0] * perp,
+                          start_xy + 2 * length / 3 * along + off[1] * perp, goal_xy])
+        side = jnp.where(jax.random.bernoulli(ks_, 0.5, (k,)), 1.0, -1.0)
+        cleared = _keep_lane_clear(side, o.replace(pos=pos, size=size, active=active), lane,
+                                   float(cfg.lane_half_width))
+        pos = jnp.where(moving[:, None], pos, cleared.pos)
+        active = jnp.where(moving, active, cleared.active)
     d_start = jnp.linalg.norm(pos[:, :2] - start_xy[None], axis=-1)
     d_goal = jnp.linalg.norm(pos[:, :2] - goal_xy[None], axis=-1)
     active = active & (d_start > cfg.clear_radius) & (d_goal > cfg.clear_radius)
