@@ -63,8 +63,8 @@ def _one(batch, i):
 
 def goal_layouts(level: float, num: int, seed: int, cfg=None):
     """``num`` goal-directed training layouts at difficulty ``level`` (batched, host)."""
-    cfg = cfg or scenarios.default_training_config()
-    cfg = cfg.copy_and_resolve_references()
+    cfg = (scenarios.default_training_config() if cfg is None else cfg
+           ).copy_and_resolve_references()
     with cfg.unlocked():
         cfg.joystick_prob = 0.0
     keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), int(level * 1000)),
