@@ -254,8 +254,6 @@ def test_continue_a_run_from_its_export(tmp_path):
     with pytest.raises(ValueError, match="not run leaves"):
         ckpt_lib.export_policy(str(tmp_path / "bad"), host.params, host.normalizer, cfg,
                                learner.spec, run_state={".rng": np.zeros(2, np.uint32)})
-    with cfg2.unlocked():
-        cfg2.train.init_from = ""
     # through the trainer, a constant rate is the config's, as on an exact resume; a
     # KL-adaptive one continues from the export (here the marked 2e-4)
     with cfg2.unlocked():

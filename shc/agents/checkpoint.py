@@ -490,6 +490,7 @@ def warm_start(state, source: str, spec: Mapping, step: int | None = None,
             f"{where} holds no run state to continue (a policy export holds it only when "
             "written with its critics by shc.train since run_state was added); warm-start "
             "it as a new stage instead (train.init_continue=False)")
+
     def take(key, x):  # the source's value, placed like the leaf it replaces
         return jax.device_put(jnp.asarray(saved[key][1]), getattr(x, "sharding", None))
 

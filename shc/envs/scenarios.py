@@ -121,11 +121,11 @@ def random_obstacles(key, slot_kinds, start_xy, goal_xy, cfg, difficulty):
     active = jax.random.bernoulli(jax.random.fold_in(key, 2),
                                   cfg.fill_prob * jnp.clip(difficulty, 0.0, 1.0), (k,))
     if float(cfg.lane_half_width) > 0:  # a config constant: the program has it or not
-        kl, ks_ = jax.random.split(jax.random.fold_in(key, 3))
-        off = _u(kl, -float(cfg.lane_lateral), float(cfg.lane_lateral), (2,))
+        k_lane, k_side = jax.random.split(jax.random.fold_in(key, 3))
+        off = _u(k_lane, -float(cfg.lane_lateral), float(cfg.lane_lateral), (2,))
         lane = jnp.stack([start_xy, start_xy + length / 3 * along + off[0] * perp,
                           start_xy + 2 * length / 3 * along + off[1] * perp, goal_xy])
-        side = jnp.where(jax.random.bernoulli(ks_, 0.5, (k,)), 1.0, -1.0)
+        side = jnp.where(jax.random.bernoulli(k_side, 0.5, (k,)), 1.0, -1.0)
         cleared = _keep_lane_clear(side, o.replace(pos=pos, size=size, active=active), lane,
                                    float(cfg.lane_half_width))
         pos = jnp.where(moving[:, None], pos, cleared.pos)
