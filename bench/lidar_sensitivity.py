@@ -18,6 +18,13 @@ obstacles shows the same small difference in every band. At every step a check a
 the real scan through the same path (obstacles kept) and requires it to equal the env's
 observation.
 
+Three more columns say where along the actor the obstacles' effect is lost: the change of
+the point encoder's embedding (``|e - e_free|``, the same encoder on the step's two scans), of
+the GRU state (``|h - h_free|``, the two copies' carries after the step) and of the action
+(scaled by the policy's std), each an L2 norm divided by that layer's spread (the mean
+distance of the real copy's vectors from their mean over the alive steps). A layer that moves
+with the obstacles while the next one does not points at the next one, not at the encoder.
+
 A CPU diagnostic: 4 envs x 250 steps take ~3 min on 2 cores.
 """
 
@@ -37,12 +44,16 @@ BANDS = ((0.0, 0.6, "unsafe <0.6"), (0.6, 1.2, "uncomf 0.6-1.2"), (1.2, 2.5, "1.
 def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
                 seed: int = 1) -> list[dict]:
     """For each difficulty in ``levels`` (one compiled program serves them all):
-    {"level", "d_obs", "diff", "changed", "alive", "check_max_err"}, per env and step the
+    {"level", "d_obs", "diff", "changed", "alive", "emb", "emb_diff", "gru", "gru_diff",
+    "check_max_err"}, per env and step the
     nearest obstacle distance (m), the RMS action difference in units of the action std,
     the number of points of the step's scan that the obstacles change (valid in one
     scan only, or valid in both at other places), whether the step is alive, and the largest
-    |recast - observed| of the recast check (must be 0)."""
+    |recast - observed| of the recast check (must be 0); the real copy's embedding and GRU
+    state, and the L2 norms of their differences from the obstacle-free copy's."""
     from bench.reward_breakdown import check_level, policy_and_env
+    from shc.agents import load_networks
+    from shc.agents.networks import ChunkedPointEncoder
     from shc.envs import scenarios
 
     levels = [float(x) for x in levels]
@@ -52,6 +63,13 @@ def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
     if "lidar" not in env.observation_spec:
         raise ValueError(f"{checkpoint} was trained without LiDAR: nothing to probe")
     std = np.exp(np.asarray(pp["params"]["log_std"], np.float64))
+    net = load_networks(checkpoint)[0].module
+    enc = ChunkedPointEncoder(tuple(net.point_hidden), net.lidar_embed, net.activation,
+                              chunk=int(net.encoder_chunk), dtype=str(net.encoder_dtype))
+
+    def embed(obs):  # the actor's embedding of one scan (the points are not normalized)
+        return enc.apply({"params": pp["params"]["point_encoder"]}, obs["lidar"][None],
+                         obs["lidar_mask"][None])[0]
 
     def one(key, level):
         k_layout, key = jax.random.split(key)
@@ -75,8 +93,11 @@ def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
             changed = jnp.sum((m != m_cf) | (m & m_cf & moved))
             alive = ~done
             diff = jnp.sqrt(jnp.mean(((a - a_cf) / std) ** 2))
+            e = embed(st.obs)
             rec = dict(d_obs=st.metrics["d_obs"], diff=diff, alive=alive,
-                       changed=changed, err=jnp.where(alive, err, 0.0))
+                       changed=changed, err=jnp.where(alive, err, 0.0), act=a / std, emb=e,
+                       emb_diff=jnp.linalg.norm(e - embed(obs_cf)), gru=n_carry["gru"],
+                       gru_diff=jnp.linalg.norm(n_carry["gru"] - n_carry_cf["gru"]))
             c = (ns, n_carry, n_carry_cf, nobs_cf, done | (ns.done > 0))
             return c, rec
 
@@ -89,23 +110,35 @@ def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
     out = []
     for level in levels:
         rec = jax.device_get(run(keys, jnp.float32(level)))
-        out.append(dict(level=level, d_obs=np.asarray(rec["d_obs"]),
-                        diff=np.asarray(rec["diff"]), changed=np.asarray(rec["changed"]),
-                        alive=np.asarray(rec["alive"]), check_max_err=float(np.max(rec["err"]))))
+        r = {k: np.asarray(rec[k]) for k in ("d_obs", "diff", "changed", "alive", "act", "emb",
+                                             "emb_diff", "gru", "gru_diff")}
+        out.append(dict(r, level=level, check_max_err=float(np.max(rec["err"]))))
     return out
 
 
-def table(r: dict) -> list[tuple[str, int, float, float]]:
-    """(band, alive steps, mean action difference / std, mean changed scan points)."""
+def spread(x: np.ndarray, alive: np.ndarray) -> float:
+    """Mean L2 distance of the vectors ``x[alive]`` ([S, D]) from their mean."""
+    v = x[alive]
+    return float(np.linalg.norm(v - v.mean(0), axis=-1).mean()) if len(v) else float("nan")
+
+
+def table(r: dict) -> list[tuple[str, int, float, float, float, float, float]]:
+    """(band, alive steps, mean action difference / std, mean changed scan points,
+    mean |e - e_free| / spread(e), mean |h - h_free| / spread(h), mean |a - a_free| /
+    spread(a), the actions in units of their std)."""
     rows = []
     # step 0 is skipped: both copies read the same first (real) scan
     alive = r["alive"][:, 1:]
     d, diff, ch = r["d_obs"][:, 1:], r["diff"][:, 1:], r["changed"][:, 1:]
+    s_e, s_h = spread(r["emb"][:, 1:], alive), spread(r["gru"][:, 1:], alive)
+    de, dh = r["emb_diff"][:, 1:] / s_e, r["gru_diff"][:, 1:] / s_h
+    act = r["act"][:, 1:]  # diff is an RMS over the joints: sqrt(A) diff is the L2 norm
+    da = diff * np.sqrt(act.shape[-1]) / spread(act, alive)
     for lo, hi, name in BANDS:
         m = alive & (d >= lo) & (d < hi)
         n = int(m.sum())
-        rows.append((name, n, float(diff[m].mean()) if n else float("nan"),
-                     float(ch[m].mean()) if n else float("nan")))
+        rows.append((name, n) + tuple(float(x[m].mean()) if n else float("nan")
+                                      for x in (diff, ch, de, dh, da)))
     return rows
 
 
@@ -128,9 +161,11 @@ def main(argv=None):
             print(f"\n{ck}  level {r['level']}  {args.envs} envs x {args.steps} steps "
                   f"({time.time() - t0:.0f} s so far; recast check max err "
                   f"{r['check_max_err']:.1e})")
-            print(f"{'d_obs band':<16}{'steps':>7}{'|a-a_free|/std':>16}{'pts changed':>13}")
-            for name, n, dif, ch in table(r):
-                print(f"{name:<16}{n:>7}{dif:>16.3f}{ch:>13.1f}")
+            print(f"{'d_obs band':<16}{'steps':>7}{'|a-a_free|/std':>16}{'pts changed':>13}"
+                  f"{'|e-e_free|/spread':>19}{'|h-h_free|/spread':>19}{'|a-a_free|/spread':>19}")
+            for name, n, dif, ch, de, dh, da in table(r):
+                print(f"{name:<16}{n:>7}{dif:>16.3f}{ch:>13.1f}{de:>19.3f}{dh:>19.3f}"
+                      f"{da:>19.3f}")
 
 
 if __name__ == "__main__":

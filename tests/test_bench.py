@@ -150,11 +150,18 @@ def test_lidar_sensitivity_counterfactual_is_exact():
         os.path.join(root, "training", "locomotion", "policy"), [0.0, 1.0], envs=1, steps=3)
     assert free["check_max_err"] == 0.0 and full["check_max_err"] == 0.0
     assert np.all(free["changed"] == 0) and np.all(free["diff"] == 0.0)
+    assert np.all(free["emb_diff"] == 0.0) and np.all(free["gru_diff"] == 0.0)
     assert full["diff"][0, 0] == 0.0 and full["changed"][0, 0] == 0  # same first scan
+    assert full["emb_diff"][0, 0] == 0.0 and full["gru_diff"][0, 0] == 0.0
+    # a scan the obstacles change moves the embedding (its mean pooling sees every point)
+    assert np.all(full["emb_diff"][full["changed"] > 0] > 0.0)
+    assert full["emb"].shape == (1, 3, 64) and full["gru"].shape[:2] == (1, 3)
     assert np.all(np.isfinite(full["diff"])) and np.all(full["changed"] >= 0)
     rows = lidar_sensitivity.table(full)
     assert [r[0] for r in rows] == [b[2] for b in lidar_sensitivity.BANDS]
     assert sum(r[1] for r in rows) == int(full["alive"][:, 1:].sum())
+    assert math.isclose(lidar_sensitivity.spread(np.array([[[0.0, 0.0], [2.0, 0.0]]]),
+                                                 np.array([[True, True]])), 1.0)
 
 
 def test_lidar_sensitivity_rejects_a_level_outside_the_curriculum():

@@ -5,8 +5,9 @@ the jitted learner and checkpoints.
 for evaluation, notebooks and export; ``make_train_step(env, cfg)`` builds training.
 """
 
-from shc.agents.checkpoint import CheckpointError, Checkpointer, export_policy, load_policy
+from shc.agents.checkpoint import (CheckpointError, Checkpointer, export_policy, load_networks,
+                                   load_policy)
 from shc.agents.learner import TrainState, make_learner, make_train_step
 
-__all__ = ["CheckpointError", "Checkpointer", "TrainState", "export_policy", "load_policy",
-           "make_learner", "make_train_step"]
+__all__ = ["CheckpointError", "Checkpointer", "TrainState", "export_policy", "load_networks",
+           "load_policy", "make_learner", "make_train_step"]

@@ -709,6 +709,15 @@ def load_policy(checkpoint_dir: str, step: int | None = None):
     """
     from shc.agents.learner import make_policy_fn
 
+    networks, params, obs_clip = load_networks(checkpoint_dir, step)
+    return make_policy_fn(networks, obs_clip), params, networks.init_carry(())
+
+
+def load_networks(checkpoint_dir: str, step: int | None = None):
+    """What :func:`load_policy` builds its policy from: ``(networks, params, obs_clip)``,
+    the :class:`~shc.agents.networks.Networks` of the checkpoint's own config, its
+    ``{"params": actor parameters, "normalizer": ...}`` and the observation clip (for
+    probes that apply parts of the network, e.g. ``bench.lidar_sensitivity``)."""
     path = os.fspath(checkpoint_dir)
     if is_export(path):
         meta, blob = _read_export(path)
@@ -747,7 +756,7 @@ def load_policy(checkpoint_dir: str, step: int | None = None):
             out.append(v)
         params = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), out)
     params = jax.tree.map(jnp.asarray, params)
-    return make_policy_fn(networks, obs_clip), params, networks.init_carry(())
+    return networks, params, obs_clip
 
 
 def main(argv=None) -> int:
