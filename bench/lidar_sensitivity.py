@@ -44,13 +44,14 @@ BANDS = ((0.0, 0.6, "unsafe <0.6"), (0.6, 1.2, "uncomf 0.6-1.2"), (1.2, 2.5, "1.
 def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
                 seed: int = 1) -> list[dict]:
     """For each difficulty in ``levels`` (one compiled program serves them all):
-    {"level", "d_obs", "diff", "changed", "alive", "emb", "emb_diff", "gru", "gru_diff",
-    "check_max_err"}, per env and step the
+    {"level", "d_obs", "diff", "changed", "alive", "act", "emb", "emb_diff", "gru",
+    "gru_diff", "check_max_err"}, per env and step the
     nearest obstacle distance (m), the RMS action difference in units of the action std,
     the number of points of the step's scan that the obstacles change (valid in one
     scan only, or valid in both at other places), whether the step is alive, and the largest
-    |recast - observed| of the recast check (must be 0); the real copy's embedding and GRU
-    state, and the L2 norms of their differences from the obstacle-free copy's."""
+    |recast - observed| of the recast check (must be 0); the real copy's action (in units of
+    the action std), embedding and GRU state, and the L2 norms of the embedding's and the
+    GRU state's differences from the obstacle-free copy's."""
     from bench.reward_breakdown import check_level, policy_and_env
     from shc.agents import load_networks
     from shc.agents.networks import ChunkedPointEncoder
