@@ -24,6 +24,9 @@ the GRU state (``|h - h_free|``, the two copies' carries after the step) and of 
 (scaled by the policy's std), each an L2 norm divided by that layer's spread (the mean
 distance of the real copy's vectors from their mean over the alive steps). A layer that moves
 with the obstacles while the next one does not points at the next one, not at the encoder.
+``--jitter SIGMA`` adds a control: a third copy reads the real scan with every point jittered
+by N(0, SIGMA^2), a change that carries no obstacle, so that a large GRU difference can be
+told from a GRU that amplifies any change of its input.
 
 A CPU diagnostic: 4 envs x 250 steps take ~3 min on 2 cores.
 """
@@ -42,7 +45,7 @@ BANDS = ((0.0, 0.6, "unsafe <0.6"), (0.6, 1.2, "uncomf 0.6-1.2"), (1.2, 2.5, "1.
 
 
 def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
-                seed: int = 1) -> list[dict]:
+                seed: int = 1, jitter: float = 0.0) -> list[dict]:
     """For each difficulty in ``levels`` (one compiled program serves them all):
     {"level", "d_obs", "diff", "changed", "alive", "act", "emb", "emb_diff", "gru",
     "gru_diff", "check_max_err"}, per env and step the
@@ -51,13 +54,19 @@ def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
     scan only, or valid in both at other places), whether the step is alive, and the largest
     |recast - observed| of the recast check (must be 0); the real copy's action (in units of
     the action std), embedding and GRU state, and the L2 norms of the embedding's and the
-    GRU state's differences from the obstacle-free copy's."""
+    GRU state's differences from the obstacle-free copy's. With ``jitter`` > 0 (m) a third
+    copy (its own carry) reads the real scan with every point moved by N(0, jitter^2) per
+    coordinate, a perturbation that carries no obstacle: "emb_jit", "gru_jit" (L2 norms as
+    above) and "diff_jit" (RMS / std as "diff") against the real copy, the control that
+    tells information from the GRU's own sensitivity to any change of its input."""
     from bench.reward_breakdown import check_level, policy_and_env
     from shc.agents import load_networks
     from shc.agents.networks import ChunkedPointEncoder
     from shc.envs import scenarios
 
     levels = [float(x) for x in levels]
+    if not jitter >= 0.0:
+        raise ValueError(f"jitter must be >= 0 (m), got {jitter}")
     for level in levels:
         check_level(level)
     env, params, policy_fn, pp, carry0, layout_cfg = policy_and_env(checkpoint)
@@ -76,9 +85,10 @@ def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
         k_layout, key = jax.random.split(key)
         layout = scenarios.training_layout(k_layout, env.slot_kinds, layout_cfg, level)
         st0 = env.reset_to_layout(params, key, layout)  # both copies read its real scan
+        k_jit = jax.random.fold_in(key, 1)  # the control copy's point noise
 
         def body(c, t):
-            st, carry, carry_cf, obs_cf, done = c
+            st, carry, carry_cf, obs_cf, done, carry_jit = c
             a, n_carry = policy_fn(pp, carry, st.obs)
             a_cf, n_carry_cf = policy_fn(pp, carry_cf, obs_cf)
             ns = env.step(params, st, a)
@@ -99,10 +109,18 @@ def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
                        changed=changed, err=jnp.where(alive, err, 0.0), act=a / std, emb=e,
                        emb_diff=jnp.linalg.norm(e - embed(obs_cf)), gru=n_carry["gru"],
                        gru_diff=jnp.linalg.norm(n_carry["gru"] - n_carry_cf["gru"]))
-            c = (ns, n_carry, n_carry_cf, nobs_cf, done | (ns.done > 0))
+            if jitter > 0.0:
+                noise = jitter * jax.random.normal(jax.random.fold_in(k_jit, t),
+                                                   st.obs["lidar"].shape)
+                obs_jit = dict(st.obs, lidar=st.obs["lidar"] + noise)
+                a_jit, carry_jit = policy_fn(pp, carry_jit, obs_jit)
+                rec.update(emb_jit=jnp.linalg.norm(e - embed(obs_jit)),
+                           gru_jit=jnp.linalg.norm(n_carry["gru"] - carry_jit["gru"]),
+                           diff_jit=jnp.sqrt(jnp.mean(((a - a_jit) / std) ** 2)))
+            c = (ns, n_carry, n_carry_cf, nobs_cf, done | (ns.done > 0), carry_jit)
             return c, rec
 
-        c0 = (st0, carry0, carry0, st0.obs, jnp.zeros((), bool))
+        c0 = (st0, carry0, carry0, st0.obs, jnp.zeros((), bool), carry0)
         _, rec = jax.lax.scan(body, c0, jnp.arange(steps))
         return rec
 
@@ -111,8 +129,7 @@ def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
     out = []
     for level in levels:
         rec = jax.device_get(run(keys, jnp.float32(level)))
-        r = {k: np.asarray(rec[k]) for k in ("d_obs", "diff", "changed", "alive", "act", "emb",
-                                             "emb_diff", "gru", "gru_diff")}
+        r = {k: np.asarray(v) for k, v in rec.items() if k != "err"}
         out.append(dict(r, level=level, check_max_err=float(np.max(rec["err"]))))
     return out
 
@@ -123,10 +140,11 @@ def spread(x: np.ndarray, alive: np.ndarray) -> float:
     return float(np.linalg.norm(v - v.mean(0), axis=-1).mean()) if len(v) else float("nan")
 
 
-def table(r: dict) -> list[tuple[str, int, float, float, float, float, float]]:
+def table(r: dict) -> list[tuple]:
     """(band, alive steps, mean action difference / std, mean changed scan points,
     mean |e - e_free| / spread(e), mean |h - h_free| / spread(h), mean |a - a_free| /
-    spread(a), the actions in units of their std)."""
+    spread(a), the actions in units of their std), and with the jitter control three more:
+    its embedding, GRU state and action changes over the same spreads."""
     rows = []
     # step 0 is skipped: both copies read the same first (real) scan
     alive = r["alive"][:, 1:]
@@ -135,11 +153,15 @@ def table(r: dict) -> list[tuple[str, int, float, float, float, float, float]]:
     de, dh = r["emb_diff"][:, 1:] / s_e, r["gru_diff"][:, 1:] / s_h
     act = r["act"][:, 1:]  # diff is an RMS over the joints: sqrt(A) diff is the L2 norm
     da = diff * np.sqrt(act.shape[-1]) / spread(act, alive)
+    cols = [diff, ch, de, dh, da]
+    if "gru_jit" in r:  # the control copy's changes, in the same units
+        cols += [r["emb_jit"][:, 1:] / s_e, r["gru_jit"][:, 1:] / s_h,
+                 r["diff_jit"][:, 1:] * np.sqrt(act.shape[-1]) / spread(act, alive)]
     for lo, hi, name in BANDS:
         m = alive & (d >= lo) & (d < hi)
         n = int(m.sum())
         rows.append((name, n) + tuple(float(x[m].mean()) if n else float("nan")
-                                      for x in (diff, ch, de, dh, da)))
+                                      for x in cols))
     return rows
 
 
@@ -152,21 +174,28 @@ def main(argv=None):
     ap.add_argument("--envs", type=int, default=4)
     ap.add_argument("--steps", type=int, default=250)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--jitter", type=float, default=0.0,
+                    help="m; > 0 adds the control copy that reads the real scan with its "
+                         "points jittered by this std (three more columns)")
     args = ap.parse_args(argv)
     for ck in args.checkpoint:
         t0 = time.time()
-        for r in sensitivity(ck, args.level or [1.0], args.envs, args.steps, args.seed):
+        for r in sensitivity(ck, args.level or [1.0], args.envs, args.steps, args.seed,
+                             args.jitter):
             if r["check_max_err"] > 1e-5:
                 raise SystemExit(f"recast check failed for {ck}: max |recast - observed| = "
                                  f"{r['check_max_err']:.3g}")
             print(f"\n{ck}  level {r['level']}  {args.envs} envs x {args.steps} steps "
                   f"({time.time() - t0:.0f} s so far; recast check max err "
                   f"{r['check_max_err']:.1e})")
+            heads = ["|e-e_free|/spread", "|h-h_free|/spread", "|a-a_free|/spread"]
+            if args.jitter > 0:
+                heads += ["|e-e_jit|/spread", "|h-h_jit|/spread", "|a-a_jit|/spread"]
             print(f"{'d_obs band':<16}{'steps':>7}{'|a-a_free|/std':>16}{'pts changed':>13}"
-                  f"{'|e-e_free|/spread':>19}{'|h-h_free|/spread':>19}{'|a-a_free|/spread':>19}")
-            for name, n, dif, ch, de, dh, da in table(r):
-                print(f"{name:<16}{n:>7}{dif:>16.3f}{ch:>13.1f}{de:>19.3f}{dh:>19.3f}"
-                      f"{da:>19.3f}")
+                  + "".join(f"{h:>19}" for h in heads))
+            for name, n, dif, ch, *rest in table(r):
+                print(f"{name:<16}{n:>7}{dif:>16.3f}{ch:>13.1f}"
+                      + "".join(f"{x:>19.3f}" for x in rest))
 
 
 if __name__ == "__main__":

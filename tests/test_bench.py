@@ -147,7 +147,8 @@ def test_lidar_sensitivity_counterfactual_is_exact():
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     free, full = lidar_sensitivity.sensitivity(
-        os.path.join(root, "training", "locomotion", "policy"), [0.0, 1.0], envs=1, steps=3)
+        os.path.join(root, "training", "locomotion", "policy"), [0.0, 1.0], envs=1, steps=3,
+        jitter=0.01)
     assert free["check_max_err"] == 0.0 and full["check_max_err"] == 0.0
     assert np.all(free["changed"] == 0) and np.all(free["diff"] == 0.0)
     assert np.all(free["emb_diff"] == 0.0) and np.all(free["gru_diff"] == 0.0)
@@ -157,9 +158,17 @@ def test_lidar_sensitivity_counterfactual_is_exact():
     assert np.all(full["emb_diff"][full["changed"] > 0] > 0.0)
     assert full["emb"].shape == (1, 3, 64) and full["gru"].shape[:2] == (1, 3)
     assert np.all(np.isfinite(full["diff"])) and np.all(full["changed"] >= 0)
+    # the jitter control perturbs the scans from step 0 on, with obstacles or without (not
+    # every embedding moves: at step 2 of level 0 it did not, the embedding was near 0)
+    assert full["gru_jit"][0, 0] > 0.0 and free["gru_jit"][0, 0] > 0.0
+    assert np.all(full["emb_jit"] > 0.0) and np.any(free["emb_jit"] > 0.0)
+    assert np.all(np.isfinite(full["diff_jit"]))
     rows = lidar_sensitivity.table(full)
     assert [r[0] for r in rows] == [b[2] for b in lidar_sensitivity.BANDS]
     assert sum(r[1] for r in rows) == int(full["alive"][:, 1:].sum())
+    assert {len(r) for r in rows} == {2 + 5 + 3}
+    no_control = {k: v for k, v in full.items() if not k.endswith("_jit")}
+    assert {len(r) for r in lidar_sensitivity.table(no_control)} == {2 + 5}
     assert math.isclose(lidar_sensitivity.spread(np.array([[[0.0, 0.0], [2.0, 0.0]]]),
                                                  np.array([[True, True]])), 1.0)
 
@@ -169,3 +178,5 @@ def test_lidar_sensitivity_rejects_a_level_outside_the_curriculum():
 
     with pytest.raises(ValueError, match="level"):
         lidar_sensitivity.sensitivity("unused", [0.5, 1.5])
+    with pytest.raises(ValueError, match="jitter"):
+        lidar_sensitivity.sensitivity("unused", [0.5], jitter=-0.1)
