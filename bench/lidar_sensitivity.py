@@ -152,11 +152,11 @@ def table(r: dict) -> list[tuple]:
     s_e, s_h = spread(r["emb"][:, 1:], alive), spread(r["gru"][:, 1:], alive)
     de, dh = r["emb_diff"][:, 1:] / s_e, r["gru_diff"][:, 1:] / s_h
     act = r["act"][:, 1:]  # diff is an RMS over the joints: sqrt(A) diff is the L2 norm
-    da = diff * np.sqrt(act.shape[-1]) / spread(act, alive)
-    cols = [diff, ch, de, dh, da]
+    a_scale = np.sqrt(act.shape[-1]) / spread(act, alive)
+    cols = [diff, ch, de, dh, diff * a_scale]
     if "gru_jit" in r:  # the control copy's changes, in the same units
         cols += [r["emb_jit"][:, 1:] / s_e, r["gru_jit"][:, 1:] / s_h,
-                 r["diff_jit"][:, 1:] * np.sqrt(act.shape[-1]) / spread(act, alive)]
+                 r["diff_jit"][:, 1:] * a_scale]
     for lo, hi, name in BANDS:
         m = alive & (d >= lo) & (d < hi)
         n = int(m.sum())

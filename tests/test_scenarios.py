@@ -86,7 +86,6 @@ def test_clearance_check_detects_a_blocked_course():
     assert not scenarios.free_path_exists(lay.replace(obstacles=o), radius=0.4)
 
 
-
 def test_layout_feasibility_counts_blocked_layouts():
     """bench.layout_feasibility's shares against layouts whose answer is known: a narrow
     course as generated (passable for a 0.4 m disc, as the test above asserts) and the
@@ -153,6 +152,7 @@ def test_training_lane_keeps_a_way_through_the_static_obstacles():
                                   np.asarray(b.obstacles.pos)[moving])
     np.testing.assert_array_equal(np.asarray(a.obstacles.active)[moving],
                                   np.asarray(b.obstacles.active)[moving])
+
 
 @jax.jit
 def _start_goal_clear(batch):
