@@ -180,3 +180,30 @@ def test_lidar_sensitivity_rejects_a_level_outside_the_curriculum():
         lidar_sensitivity.sensitivity("unused", [0.5, 1.5])
     with pytest.raises(ValueError, match="jitter"):
         lidar_sensitivity.sensitivity("unused", [0.5], jitter=-0.1)
+
+
+def test_toy_staged_probe_and_arms():
+    # The probe of bench.toy_staged: with the hazard off the course (stage 1) no point is
+    # ever in sight, so it has nothing to measure; on stage 2 a fresh policy's actions and
+    # GRU state move when its LiDAR points are masked, and the action std it reports is
+    # the network's initial one, exp(init_log_std).
+    import jax
+    import numpy as np
+
+    from bench import toy_staged
+    from shc.agents import learner as learner_lib
+    from shc.envs.toy import ToyEnv
+
+    key = jax.random.PRNGKey(0)
+    cfg1 = toy_staged.toy_config(1)
+    l1 = learner_lib.make_learner(ToyEnv(cfg1.env), cfg1)
+    assert all(np.isnan(toy_staged.probe(l1, l1.init(key), key, envs=8)))
+    cfg2 = toy_staged.toy_config(2)
+    l2 = learner_lib.make_learner(ToyEnv(cfg2.env), cfg2)
+    act, gru, std = toy_staged.probe(l2, l2.init(key), key, envs=8)
+    assert act > 0.0 and gru > 0.0
+    assert math.isclose(std, math.exp(cfg2.agent.network.init_log_std), rel_tol=1e-5)
+    res = toy_staged.run_seed(0, stage1=1, stage2=1, far=5.0, arms=("warm", "blind"),
+                              log=lambda s: None)
+    assert set(res) == {"warm", "blind"} and np.isnan(res["blind"]["act"])
+    assert all(np.isfinite(res["warm"][k]) for k in ("first", "last", "act", "gru", "std"))

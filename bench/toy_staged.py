@@ -1,0 +1,185 @@
+"""Does a blind first stage teach the actor to ignore its LiDAR? A staged-training check on
+the toy CMDP.
+
+    python -m bench.toy_staged [--seeds 0 1 2] [--stage1 100] [--stage2 100]
+
+The G1 pipeline trains in stages: ``locomotion`` on obstacle-free ground, then
+``p3o_cbf`` warm-started from it among obstacles (``train.init_from``). On the G1 the
+obstacles reach the GRU state but move the actions little (``bench.lidar_sensitivity``).
+This asks whether the first stage itself causes that, on the point-mass task of
+:mod:`shc.envs.toy` where an answer takes minutes of CPU:
+
+* stage 1 ("blind"): the hazard disc sits far off the course (``hazard_offset`` =
+  ``--far``, beyond the sensing range and the arena), so every LiDAR point is masked and
+  the policy learns to walk straight to the goal with an empty scan, as the G1 learns
+  to walk on obstacle-free ground;
+* stage 2: the hazard blocks the course and moves every episode (``hazard_jitter`` =
+  (0.1, 0.5)), so only the LiDAR points tell where it is.
+
+Arms, each trained for ``--stage2`` steps of stage 2 with the same seed:
+``scratch`` (fresh networks), ``warm`` (every parameter and the observation normalizer
+from stage 1, as ``train.init_from`` does) and ``warm_fresh_norm`` (the parameters only).
+A learner without LiDAR gives the cost of one fixed detour (``blind``).
+
+Printed per arm (mean over seeds, and per seed): the hazard cost per step over stage 2's
+first 20 steps and its last 20, the success rate at the end, and the toy analogue of the
+G1 probe: on 256 deterministic episodes a second copy of the policy (its own GRU carry)
+reads the same observations with every LiDAR point masked; the RMS action difference in
+units of the action std, the GRU-state difference over the GRU state's spread, and the
+action std itself (the unit of the first).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from configs import g1 as g1_configs
+from shc.agents import learner as learner_lib
+from shc.agents import normalizer as norm_lib
+from shc.envs.toy import ToyEnv
+
+ARMS = ("scratch", "warm", "warm_fresh_norm", "blind")
+
+
+def toy_config(stage: int, lidar: bool = True, far: float = 5.0):
+    """The toy config of ``stage`` (1: hazard off the course, 2: hazard jittered on it)."""
+    cfg = g1_configs.get_config("toy")
+    if stage == 1:
+        cfg.env.hazard_offset = far
+    else:
+        cfg.env.hazard_jitter = (0.1, 0.5)
+    cfg.env.lidar = lidar
+    return cfg
+
+
+def _nanmean(x) -> float:
+    """Mean of the non-NaN entries (NaN, without numpy's warning, if there are none)."""
+    x = np.asarray(x, np.float64)
+    x = x[~np.isnan(x)]
+    return float(x.mean()) if x.size else float("nan")
+
+
+def train(learner, state, steps: int):
+    """``steps`` train steps; returns the state and the per-step hazard cost and success."""
+    hazard, success = [], []
+    for _ in range(steps):
+        state, m = learner.train_step(state)
+        hazard.append(float(m["rollout/cost/hazard"]))
+        success.append(float(m["episode_end/success"]))
+    return state, np.asarray(hazard), np.asarray(success)
+
+
+def probe(learner, state, key, envs: int = 256):
+    """Deterministic episodes, each driven by the real policy; a second copy reads every
+    observation with its LiDAR points masked. Returns (action diff RMS / std, GRU diff /
+    GRU spread, the action std), means over the alive steps in sight of the hazard (a valid
+    point)."""
+    env, nets = learner.env, learner.networks
+    ps = learner.env_params
+    clip = float(learner.cfg.agent.get("obs_clip", 5.0))
+    params, normalizer = state.params, state.normalizer
+
+    def act(obs, carry):
+        obs_n = norm_lib.normalize(normalizer, obs, clip)
+        out, carry = nets.apply_step(params, obs_n, carry, jnp.zeros((envs,), jnp.float32),
+                                     critics=False)
+        return out, carry
+
+    def body(c, _):
+        s, h, h_free, alive = c
+        out, h = act(s.obs, h)
+        blind = dict(s.obs, lidar_mask=jnp.zeros_like(s.obs["lidar_mask"]))
+        out_free, h_free = act(blind, h_free)
+        sd = jnp.exp(out["log_std"])
+        diff = jnp.sqrt(jnp.mean(((out["mean"] - out_free["mean"]) / sd) ** 2, axis=-1))
+        gdiff = jnp.linalg.norm(h["gru"] - h_free["gru"], axis=-1)
+        seen = jnp.any(s.obs["lidar_mask"], axis=-1)
+        nxt = jax.vmap(env.step, in_axes=(None, 0, 0))(ps, s, out["mean"])
+        rec = {"diff": diff, "gdiff": gdiff, "h": h["gru"], "w": alive * seen,
+               "std": jnp.mean(jnp.broadcast_to(sd, out["mean"].shape), axis=-1)}
+        return (nxt, h, h_free, alive * (1.0 - nxt.done)), rec
+
+    s0 = jax.vmap(env.reset, in_axes=(None, 0))(ps, jax.random.split(key, envs))
+    h0 = nets.init_carry((envs,))
+    _, rec = jax.lax.scan(body, (s0, h0, h0, jnp.ones((envs,))), None,
+                          length=env.episode_length)
+    w = np.asarray(rec["w"]).reshape(-1)
+    if w.sum() == 0:
+        return float("nan"), float("nan"), float("nan")  # the hazard never in sight
+    h = np.asarray(rec["h"]).reshape(w.size, -1)[w > 0]
+    spread = np.mean(np.linalg.norm(h - h.mean(0), axis=-1))
+    diff = float(np.sum(np.asarray(rec["diff"]).reshape(-1) * w) / w.sum())
+    gdiff = float(np.sum(np.asarray(rec["gdiff"]).reshape(-1) * w) / w.sum()) / spread
+    std = float(np.sum(np.asarray(rec["std"]).reshape(-1) * w) / w.sum())
+    return diff, gdiff, std
+
+
+def _copy(tree):
+    """A copy with its own buffers (``train_step`` donates the state it is given)."""
+    return jax.tree.map(jnp.copy, tree)
+
+
+def run_seed(seed: int, stage1: int, stage2: int, far: float, arms=ARMS, log=print) -> dict:
+    """Stage 1 once, then each arm's stage 2 from the same seed; ``{arm: {"first",
+    "last", "success", "act", "gru", "std"}}`` (see the module doc)."""
+    key = jax.random.PRNGKey(seed)
+    cfg1 = toy_config(1, far=far)
+    l1 = learner_lib.make_learner(ToyEnv(cfg1.env), cfg1)
+    cfg2 = toy_config(2)
+    l2 = learner_lib.make_learner(ToyEnv(cfg2.env), cfg2)
+    t0 = time.time()
+    s1, h1, s1_success = train(l1, l1.init(jax.random.fold_in(key, 1)), stage1)
+    log(f"seed {seed}: stage 1 ({stage1} steps, {time.time() - t0:.0f} s): hazard cost "
+        f"{h1[-20:].mean():.3f}, success {_nanmean(s1_success[-20:]):.3f}")
+    out = {}
+    for arm in arms:
+        if arm == "blind":
+            cfgb = toy_config(2, lidar=False)
+            lb = learner_lib.make_learner(ToyEnv(cfgb.env), cfgb)
+            _, hz, su = train(lb, lb.init(jax.random.fold_in(key, 2)), stage2)
+            out[arm] = {"first": hz[:20].mean(), "last": hz[-20:].mean(),
+                        "success": _nanmean(su[-20:]), "act": np.nan, "gru": np.nan,
+                        "std": np.nan}
+            continue
+        s = l2.init(jax.random.fold_in(key, 2))
+        if arm in ("warm", "warm_fresh_norm"):
+            s = s.replace(params=_copy(s1.params))
+        if arm == "warm":
+            s = s.replace(normalizer=_copy(s1.normalizer))
+        t0 = time.time()
+        s, hz, su = train(l2, s, stage2)
+        act, gru, std = probe(l2, s, jax.random.fold_in(key, 3))
+        out[arm] = {"first": hz[:20].mean(), "last": hz[-20:].mean(),
+                    "success": _nanmean(su[-20:]), "act": act, "gru": gru,
+                    "std": std}
+        log(f"seed {seed} {arm:16s} ({time.time() - t0:.0f} s): " + ", ".join(
+            f"{k} {v:.3f}" for k, v in out[arm].items()))
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--stage1", type=int, default=100, help="stage-1 train steps")
+    ap.add_argument("--stage2", type=int, default=100, help="stage-2 train steps")
+    ap.add_argument("--far", type=float, default=5.0, help="stage 1's hazard_offset (m)")
+    ap.add_argument("--arms", nargs="+", default=list(ARMS), choices=ARMS)
+    args = ap.parse_args(argv)
+    res = {s: run_seed(s, args.stage1, args.stage2, args.far, args.arms) for s in args.seeds}
+    cols = ("first", "last", "success", "act", "gru", "std")
+    print(f"\n{'arm':16s} " + " ".join(f"{c:>9s}" for c in cols)
+          + "   (hazard cost/step over stage 2's first / last 20 steps; success over the last"
+          " 20; LiDAR-masked copy: action diff / std, GRU diff / spread; the action std)")
+    for arm in args.arms:
+        vals = [np.mean([res[s][arm][c] for s in args.seeds]) for c in cols]
+        print(f"{arm:16s} " + " ".join(f"{v:9.3f}" for v in vals)
+              + "   per seed last: " + " ".join(f"{res[s][arm]['last']:.3f}" for s in args.seeds))
+
+
+if __name__ == "__main__":
+    main()
