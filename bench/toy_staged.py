@@ -1,7 +1,7 @@
 """Does a blind first stage teach the actor to ignore its LiDAR? A staged-training check on
 the toy CMDP.
 
-    python -m bench.toy_staged [--seeds 0 1 2] [--stage1 100] [--stage2 100]
+    python -m bench.toy_staged [--seeds 0 1 2] [--stage1 100] [--stage2 200] [--arms ...]
 
 The G1 pipeline trains in stages: ``locomotion`` on obstacle-free ground, then
 ``p3o_cbf`` warm-started from it among obstacles (``train.init_from``). On the G1 the
@@ -21,12 +21,14 @@ Arms, each trained for ``--stage2`` steps of stage 2 with the same seed:
 from stage 1, as ``train.init_from`` does) and ``warm_fresh_norm`` (the parameters only).
 A learner without LiDAR gives the cost of one fixed detour (``blind``).
 
-Printed per arm (mean over seeds, and per seed): the hazard cost per step over stage 2's
-first 20 steps and its last 20, the success rate at the end, and the toy analogue of the
-G1 probe: on 256 deterministic episodes a second copy of the policy (its own GRU carry)
-reads the same observations with every LiDAR point masked; the RMS action difference in
-units of the action std, the GRU-state difference over the GRU state's spread, and the
-action std itself (the unit of the first).
+Printed per arm (means over seeds; each seed's last-20 cost after them): the hazard cost
+per step over stage 2's first 20 steps and its last 20, the success rate at the end, and
+the toy analogue of the G1 probe: on 256 deterministic episodes a second copy of the policy
+(its own GRU carry) reads the same observations with every LiDAR point masked; over the
+alive steps with the hazard in sight, the RMS action difference in units of the action std,
+the GRU-state difference over the GRU state's spread, and the action std itself (the unit
+of the first). Measured (RESULTS.md): the warm start learns to act on the LiDAR too, later
+than from scratch, and the later the longer its blind stage.
 """
 
 from __future__ import annotations
@@ -166,7 +168,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--stage1", type=int, default=100, help="stage-1 train steps")
-    ap.add_argument("--stage2", type=int, default=100, help="stage-2 train steps")
+    ap.add_argument("--stage2", type=int, default=200, help="stage-2 train steps")
     ap.add_argument("--far", type=float, default=5.0, help="stage 1's hazard_offset (m)")
     ap.add_argument("--arms", nargs="+", default=list(ARMS), choices=ARMS)
     args = ap.parse_args(argv)
