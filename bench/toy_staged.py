@@ -18,7 +18,10 @@ This asks whether the first stage itself causes that, on the point-mass task of
 
 Arms, each trained for ``--stage2`` steps of stage 2 with the same seed:
 ``scratch`` (fresh networks), ``warm`` (every parameter and the observation normalizer
-from stage 1, as ``train.init_from`` does) and ``warm_fresh_norm`` (the parameters only).
+from stage 1, as ``train.init_from`` does), ``warm_fresh_norm`` (the parameters only) and
+``warm_reinit`` (as ``warm``, but the rows of the actor's first layer that read the GRU
+state are reset to their fresh initialization, the bias shifted so that at stage 1's mean
+GRU state the layer's output is unchanged: :func:`reinit_gru_rows`).
 A learner without LiDAR gives the cost of one fixed detour (``blind``).
 
 Printed per arm (means over seeds; each seed's last-20 cost after them): the hazard cost
@@ -45,7 +48,7 @@ from shc.agents import learner as learner_lib
 from shc.agents import normalizer as norm_lib
 from shc.envs.toy import ToyEnv
 
-ARMS = ("scratch", "warm", "warm_fresh_norm", "blind")
+ARMS = ("scratch", "warm", "warm_fresh_norm", "warm_reinit", "blind")
 
 
 def toy_config(stage: int, lidar: bool = True, far: float = 5.0):
@@ -76,11 +79,12 @@ def train(learner, state, steps: int):
     return state, np.asarray(hazard), np.asarray(success)
 
 
-def probe(learner, state, key, envs: int = 256):
-    """Deterministic episodes, each driven by the real policy; a second copy reads every
-    observation with its LiDAR points masked. Returns (action diff RMS / std, GRU diff /
-    GRU spread, the action std), means over the alive steps in sight of the hazard (a valid
-    point)."""
+def _rollout(learner, state, key, envs: int):
+    """Deterministic episodes, each driven by the real policy, beside a second copy that
+    reads every observation with its LiDAR points masked: per step and env [T, envs] the
+    action difference ("diff", RMS / std), the GRU-state difference ("gdiff", L2), the real
+    GRU state ("h", [T, envs, G]), "alive", "seen" (a valid point in the scan) and the
+    action std ("std")."""
     env, nets = learner.env, learner.networks
     ps = learner.env_params
     clip = float(learner.cfg.agent.get("obs_clip", 5.0))
@@ -102,7 +106,8 @@ def probe(learner, state, key, envs: int = 256):
         gdiff = jnp.linalg.norm(h["gru"] - h_free["gru"], axis=-1)
         seen = jnp.any(s.obs["lidar_mask"], axis=-1)
         nxt = jax.vmap(env.step, in_axes=(None, 0, 0))(ps, s, out["mean"])
-        rec = {"diff": diff, "gdiff": gdiff, "h": h["gru"], "w": alive * seen,
+        rec = {"diff": diff, "gdiff": gdiff, "h": h["gru"], "alive": alive,
+               "seen": seen.astype(jnp.float32),
                "std": jnp.mean(jnp.broadcast_to(sd, out["mean"].shape), axis=-1)}
         return (nxt, h, h_free, alive * (1.0 - nxt.done)), rec
 
@@ -110,7 +115,15 @@ def probe(learner, state, key, envs: int = 256):
     h0 = nets.init_carry((envs,))
     _, rec = jax.lax.scan(body, (s0, h0, h0, jnp.ones((envs,))), None,
                           length=env.episode_length)
-    w = np.asarray(rec["w"]).reshape(-1)
+    return jax.tree.map(np.asarray, rec)
+
+
+def probe(learner, state, key, envs: int = 256):
+    """The masked-LiDAR probe (:func:`_rollout`): (action diff RMS / std, GRU diff / GRU
+    spread, the action std), means over the alive steps in sight of the hazard (a valid
+    point); NaNs if the hazard is never in sight."""
+    rec = _rollout(learner, state, key, envs)
+    w = (rec["alive"] * rec["seen"]).reshape(-1)
     if w.sum() == 0:
         return float("nan"), float("nan"), float("nan")  # the hazard never in sight
     h = np.asarray(rec["h"]).reshape(w.size, -1)[w > 0]
@@ -119,6 +132,22 @@ def probe(learner, state, key, envs: int = 256):
     gdiff = float(np.sum(np.asarray(rec["gdiff"]).reshape(-1) * w) / w.sum()) / spread
     std = float(np.sum(np.asarray(rec["std"]).reshape(-1) * w) / w.sum())
     return diff, gdiff, std
+
+
+def reinit_gru_rows(params, fresh, h_ref):
+    """``params`` with the rows of the actor's first layer that read the GRU state (the
+    first ``G`` inputs, ``G = h_ref.shape[-1]``) taken from ``fresh`` and the layer's bias
+    shifted by ``h_ref @ (W_old - W_fresh)`` on those rows, so the layer's pre-activation at
+    GRU state ``h_ref`` is what it was for every proprio input: the stage-1 behaviour is
+    kept where the scan is empty, the sensitivity to the GRU state is a fresh network's."""
+    layer = params["actor"]["hidden_0"]
+    g = int(np.shape(h_ref)[-1])
+    k_old = jnp.asarray(layer["kernel"])
+    k_fresh = jnp.asarray(fresh["actor"]["hidden_0"]["kernel"], k_old.dtype)
+    kernel = k_old.at[:g].set(k_fresh[:g])
+    bias = layer["bias"] + jnp.asarray(h_ref, k_old.dtype) @ (k_old[:g] - k_fresh[:g])
+    actor = dict(params["actor"], hidden_0=dict(layer, kernel=kernel, bias=bias))
+    return dict(params, actor=actor)
 
 
 def _copy(tree):
@@ -138,6 +167,9 @@ def run_seed(seed: int, stage1: int, stage2: int, far: float, arms=ARMS, log=pri
     s1, h1, s1_success = train(l1, l1.init(jax.random.fold_in(key, 1)), stage1)
     log(f"seed {seed}: stage 1 ({stage1} steps, {time.time() - t0:.0f} s): hazard cost "
         f"{h1[-20:].mean():.3f}, success {_nanmean(s1_success[-20:]):.3f}")
+    rec1 = _rollout(l1, s1, key, 256)  # stage 1's GRU states (empty scans) for warm_reinit
+    a1 = rec1["alive"].reshape(-1) > 0
+    h_ref = rec1["h"].reshape(a1.size, -1)[a1].mean(0)
     out = {}
     for arm in arms:
         if arm == "blind":
@@ -151,7 +183,9 @@ def run_seed(seed: int, stage1: int, stage2: int, far: float, arms=ARMS, log=pri
         s = l2.init(jax.random.fold_in(key, 2))
         if arm in ("warm", "warm_fresh_norm"):
             s = s.replace(params=_copy(s1.params))
-        if arm == "warm":
+        if arm == "warm_reinit":
+            s = s.replace(params=reinit_gru_rows(_copy(s1.params), s.params, h_ref))
+        if arm in ("warm", "warm_reinit"):
             s = s.replace(normalizer=_copy(s1.normalizer))
         t0 = time.time()
         s, hz, su = train(l2, s, stage2)

@@ -203,7 +203,41 @@ def test_toy_staged_probe_and_arms():
     act, gru, std = toy_staged.probe(l2, l2.init(key), key, envs=8)
     assert act > 0.0 and gru > 0.0
     assert math.isclose(std, math.exp(cfg2.agent.network.init_log_std), rel_tol=1e-5)
-    res = toy_staged.run_seed(0, stage1=1, stage2=1, far=5.0, arms=("warm", "blind"),
-                              log=lambda s: None)
-    assert set(res) == {"warm", "blind"} and np.isnan(res["blind"]["act"])
-    assert all(np.isfinite(res["warm"][k]) for k in ("first", "last", "act", "gru", "std"))
+    res = toy_staged.run_seed(0, stage1=1, stage2=1, far=5.0,
+                              arms=("warm", "warm_reinit", "blind"), log=lambda s: None)
+    assert set(res) == {"warm", "warm_reinit", "blind"} and np.isnan(res["blind"]["act"])
+    for arm in ("warm", "warm_reinit"):
+        assert all(np.isfinite(res[arm][k]) for k in ("first", "last", "act", "gru", "std"))
+
+
+def test_toy_staged_reinit_keeps_the_layer_at_the_reference_state():
+    # reinit_gru_rows: the GRU-state rows of the actor's first layer become the fresh
+    # ones, the proprio rows stay, and at GRU state h_ref the layer's pre-activation is
+    # the old one for any proprio input (checked against a hand-written affine map).
+    import numpy as np
+
+    from bench import toy_staged
+
+    rng = np.random.default_rng(0)
+    g, p, n = 3, 4, 5
+    def normal(*shape):
+        return rng.normal(size=shape).astype(np.float32)  # the networks' dtype
+
+    old = {"actor": {"hidden_0": {"kernel": normal(g + p, n), "bias": normal(n)},
+                     "out": {"bias": np.ones(2, np.float32)}},
+           "log_std": np.zeros(2, np.float32)}
+    fresh = {"actor": {"hidden_0": {"kernel": normal(g + p, n), "bias": np.zeros(n, np.float32)}}}
+    h_ref = normal(g)
+    new = toy_staged.reinit_gru_rows(old, fresh, h_ref)
+    k = np.asarray(new["actor"]["hidden_0"]["kernel"])
+    b = np.asarray(new["actor"]["hidden_0"]["bias"])
+    np.testing.assert_array_equal(k[:g], fresh["actor"]["hidden_0"]["kernel"][:g])
+    np.testing.assert_array_equal(k[g:], old["actor"]["hidden_0"]["kernel"][g:])
+    for _ in range(3):
+        x = np.concatenate([h_ref, normal(p)])
+        want = x @ old["actor"]["hidden_0"]["kernel"] + old["actor"]["hidden_0"]["bias"]
+        np.testing.assert_allclose(x @ k + b, want, rtol=1e-5, atol=1e-5)  # float32
+    x = np.concatenate([h_ref + 1.0, np.zeros(p)])  # away from h_ref the fresh rows act
+    assert not np.allclose(x @ k + b, x @ old["actor"]["hidden_0"]["kernel"]
+                           + old["actor"]["hidden_0"]["bias"])
+    assert new["log_std"] is old["log_std"] and new["actor"]["out"] is old["actor"]["out"]
