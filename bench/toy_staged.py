@@ -43,6 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from bench.lidar_sensitivity import spread
 from configs import g1 as g1_configs
 from shc.agents import learner as learner_lib
 from shc.agents import normalizer as norm_lib
@@ -123,15 +124,11 @@ def probe(learner, state, key, envs: int = 256):
     spread, the action std), means over the alive steps in sight of the hazard (a valid
     point); NaNs if the hazard is never in sight."""
     rec = _rollout(learner, state, key, envs)
-    w = (rec["alive"] * rec["seen"]).reshape(-1)
-    if w.sum() == 0:
+    m = (rec["alive"] * rec["seen"]) > 0
+    if not m.any():
         return float("nan"), float("nan"), float("nan")  # the hazard never in sight
-    h = np.asarray(rec["h"]).reshape(w.size, -1)[w > 0]
-    spread = np.mean(np.linalg.norm(h - h.mean(0), axis=-1))
-    diff = float(np.sum(np.asarray(rec["diff"]).reshape(-1) * w) / w.sum())
-    gdiff = float(np.sum(np.asarray(rec["gdiff"]).reshape(-1) * w) / w.sum()) / spread
-    std = float(np.sum(np.asarray(rec["std"]).reshape(-1) * w) / w.sum())
-    return diff, gdiff, std
+    return (float(rec["diff"][m].mean()), float(rec["gdiff"][m].mean()) / spread(rec["h"], m),
+            float(rec["std"][m].mean()))
 
 
 def reinit_gru_rows(params, fresh, h_ref):
@@ -168,8 +165,7 @@ def run_seed(seed: int, stage1: int, stage2: int, far: float, arms=ARMS, log=pri
     log(f"seed {seed}: stage 1 ({stage1} steps, {time.time() - t0:.0f} s): hazard cost "
         f"{h1[-20:].mean():.3f}, success {_nanmean(s1_success[-20:]):.3f}")
     rec1 = _rollout(l1, s1, key, 256)  # stage 1's GRU states (empty scans) for warm_reinit
-    a1 = rec1["alive"].reshape(-1) > 0
-    h_ref = rec1["h"].reshape(a1.size, -1)[a1].mean(0)
+    h_ref = rec1["h"][rec1["alive"] > 0].mean(0)
     out = {}
     for arm in arms:
         if arm == "blind":
