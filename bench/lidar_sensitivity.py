@@ -60,7 +60,6 @@ def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
     above) and "diff_jit" (RMS / std as "diff") against the real copy, the control that
     tells information from the GRU's own sensitivity to any change of its input."""
     from bench.reward_breakdown import check_level, policy_and_env
-    from shc.agents import load_networks
     from shc.agents.networks import ChunkedPointEncoder
     from shc.envs import scenarios
 
@@ -69,11 +68,11 @@ def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
         raise ValueError(f"jitter must be >= 0 (m), got {jitter}")
     for level in levels:
         check_level(level)
-    env, params, policy_fn, pp, carry0, layout_cfg = policy_and_env(checkpoint)
+    env, params, policy_fn, pp, carry0, layout_cfg, networks = policy_and_env(checkpoint)
     if "lidar" not in env.observation_spec:
         raise ValueError(f"{checkpoint} was trained without LiDAR: nothing to probe")
     std = np.exp(np.asarray(pp["params"]["log_std"], np.float64))
-    net = load_networks(checkpoint)[0].module
+    net = networks.module
     enc = ChunkedPointEncoder(tuple(net.point_hidden), net.lidar_embed, net.activation,
                               chunk=int(net.encoder_chunk), dtype=str(net.encoder_dtype))
 
