@@ -28,6 +28,15 @@ with the obstacles while the next one does not points at the next one, not at th
 by N(0, SIGMA^2), a change that carries no obstacle, so that a large GRU difference can be
 told from a GRU that amplifies any change of its input.
 
+The actor MLP's first layer reads ``concat(h, proprio history)``: its pre-activation is
+``u = W_h h + W_p x + b``. Two more columns split it: the spread of the GRU block ``W_h h``
+over the spread of ``u`` (how much of what the first layer sees varies with the GRU state at
+all) and the obstacles' change of it, ``|W_h (h - h_free)|``, over the spread of ``u``. With
+the GRU state moving in full while this one stays small, the obstacles are drowned in the
+first layer by the proprio block; with this one large, the damping is in the deeper layers.
+A check rebuilds the action from ``u`` through the rest of the actor (it must equal the
+policy's: same normalization, input order and GRU output).
+
 A CPU diagnostic: 4 envs x 250 steps take ~3 min on 2 cores.
 """
 
@@ -48,19 +57,23 @@ def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
                 seed: int = 1, jitter: float = 0.0) -> list[dict]:
     """For each difficulty in ``levels`` (one compiled program serves them all):
     {"level", "d_obs", "diff", "changed", "alive", "act", "emb", "emb_diff", "gru",
-    "gru_diff", "check_max_err"}, per env and step the
+    "gru_diff", "u_h", "u", "u_h_diff", "check_max_err", "split_max_err"}, per env and step the
     nearest obstacle distance (m), the RMS action difference in units of the action std,
     the number of points of the step's scan that the obstacles change (valid in one
     scan only, or valid in both at other places), whether the step is alive, and the largest
     |recast - observed| of the recast check (must be 0); the real copy's action (in units of
     the action std), embedding and GRU state, and the L2 norms of the embedding's and the
-    GRU state's differences from the obstacle-free copy's. With ``jitter`` > 0 (m) a third
+    GRU state's differences from the obstacle-free copy's; the actor's first layer's GRU
+    block ``W_h h`` and pre-activation ``u`` (the module doc), the L2 norm of the GRU
+    block's difference from the obstacle-free copy's, and the largest |action rebuilt from
+    u - policy action| (must be ~0, float32 rounding). With ``jitter`` > 0 (m) a third
     copy (its own carry) reads the real scan with every point moved by N(0, jitter^2) per
     coordinate, a perturbation that carries no obstacle: "emb_jit", "gru_jit" (L2 norms as
     above) and "diff_jit" (RMS / std as "diff") against the real copy, the control that
     tells information from the GRU's own sensitivity to any change of its input."""
     from bench.reward_breakdown import check_level, policy_and_env
-    from shc.agents.networks import ChunkedPointEncoder
+    from shc.agents import normalizer as norm_lib
+    from shc.agents.networks import ACTIVATIONS, ChunkedPointEncoder
     from shc.envs import scenarios
 
     levels = [float(x) for x in levels]
@@ -68,13 +81,29 @@ def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
         raise ValueError(f"jitter must be >= 0 (m), got {jitter}")
     for level in levels:
         check_level(level)
-    env, params, policy_fn, pp, carry0, layout_cfg, networks = policy_and_env(checkpoint)
+    env, params, policy_fn, pp, carry0, layout_cfg, networks, obs_clip = policy_and_env(
+        checkpoint)
     if "lidar" not in env.observation_spec:
         raise ValueError(f"{checkpoint} was trained without LiDAR: nothing to probe")
     std = np.exp(np.asarray(pp["params"]["log_std"], np.float64))
     net = networks.module
     enc = ChunkedPointEncoder(tuple(net.point_hidden), net.lidar_embed, net.activation,
                               chunk=int(net.encoder_chunk), dtype=str(net.encoder_dtype))
+    actor = pp["params"]["actor"]
+    n_hidden = len(tuple(net.actor_hidden))
+    g = int(net.gru_size)
+    act_fn = ACTIVATIONS[net.activation]
+
+    def first_layer(obs, h):  # (W_h h, W_p x): the actor's first layer, split by input block
+        x = norm_lib.normalize(pp["normalizer"], obs, obs_clip)["proprio"]
+        w = actor["hidden_0"]["kernel"]
+        return h @ w[:g], jnp.reshape(x, (-1,)).astype(w.dtype) @ w[g:]
+
+    def actor_from(u):  # the action from the first layer's pre-activation u
+        x = act_fn(u)
+        for i in range(1, n_hidden):
+            x = act_fn(x @ actor[f"hidden_{i}"]["kernel"] + actor[f"hidden_{i}"]["bias"])
+        return x @ actor["out"]["kernel"] + actor["out"]["bias"]
 
     def embed(obs):  # the actor's embedding of one scan (the points are not normalized)
         return enc.apply({"params": pp["params"]["point_encoder"]}, obs["lidar"][None],
@@ -104,10 +133,16 @@ def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
             alive = ~done
             diff = jnp.sqrt(jnp.mean(((a - a_cf) / std) ** 2))
             e = embed(st.obs)
+            u_h, u_p = first_layer(st.obs, n_carry["gru"])
+            u_h_cf, _ = first_layer(obs_cf, n_carry_cf["gru"])
+            u = u_h + u_p + actor["hidden_0"]["bias"]
+            split_err = jnp.max(jnp.abs(actor_from(u) - a))
             rec = dict(d_obs=st.metrics["d_obs"], diff=diff, alive=alive,
                        changed=changed, err=jnp.where(alive, err, 0.0), act=a / std, emb=e,
                        emb_diff=jnp.linalg.norm(e - embed(obs_cf)), gru=n_carry["gru"],
-                       gru_diff=jnp.linalg.norm(n_carry["gru"] - n_carry_cf["gru"]))
+                       gru_diff=jnp.linalg.norm(n_carry["gru"] - n_carry_cf["gru"]),
+                       u_h=u_h, u=u, u_h_diff=jnp.linalg.norm(u_h - u_h_cf),
+                       split_err=jnp.where(alive, split_err, 0.0))
             if jitter > 0.0:
                 noise = jitter * jax.random.normal(jax.random.fold_in(k_jit, t),
                                                    st.obs["lidar"].shape)
@@ -128,8 +163,9 @@ def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
     out = []
     for level in levels:
         rec = jax.device_get(run(keys, jnp.float32(level)))
-        r = {k: np.asarray(v) for k, v in rec.items() if k != "err"}
-        out.append(dict(r, level=level, check_max_err=float(np.max(rec["err"]))))
+        r = {k: np.asarray(v) for k, v in rec.items() if k not in ("err", "split_err")}
+        out.append(dict(r, level=level, check_max_err=float(np.max(rec["err"])),
+                        split_max_err=float(np.max(rec["split_err"]))))
     return out
 
 
@@ -139,11 +175,19 @@ def spread(x: np.ndarray, alive: np.ndarray) -> float:
     return float(np.linalg.norm(v - v.mean(0), axis=-1).mean()) if len(v) else float("nan")
 
 
+def gru_share(r: dict) -> float:
+    """spread(W_h h) / spread(u) over the alive steps: the part of the actor's first-layer
+    pre-activation that varies with the GRU state (the module doc)."""
+    alive = r["alive"][:, 1:]
+    return spread(r["u_h"][:, 1:], alive) / spread(r["u"][:, 1:], alive)
+
+
 def table(r: dict) -> list[tuple]:
     """(band, alive steps, mean action difference / std, mean changed scan points,
-    mean |e - e_free| / spread(e), mean |h - h_free| / spread(h), mean |a - a_free| /
-    spread(a), the actions in units of their std), and with the jitter control three more:
-    its embedding, GRU state and action changes over the same spreads."""
+    mean |e - e_free| / spread(e), mean |h - h_free| / spread(h), mean |W_h (h - h_free)| /
+    spread(u), mean |a - a_free| / spread(a), the actions in units of their std), and with
+    the jitter control three more: its embedding, GRU state and action changes over the
+    same spreads."""
     rows = []
     # step 0 is skipped: both copies read the same first (real) scan
     alive = r["alive"][:, 1:]
@@ -152,7 +196,8 @@ def table(r: dict) -> list[tuple]:
     de, dh = r["emb_diff"][:, 1:] / s_e, r["gru_diff"][:, 1:] / s_h
     act = r["act"][:, 1:]  # diff is an RMS over the joints: sqrt(A) diff is the L2 norm
     a_scale = np.sqrt(act.shape[-1]) / spread(act, alive)
-    cols = [diff, ch, de, dh, diff * a_scale]
+    du = r["u_h_diff"][:, 1:] / spread(r["u"][:, 1:], alive)
+    cols = [diff, ch, de, dh, du, diff * a_scale]
     if "gru_jit" in r:  # the control copy's changes, in the same units
         cols += [r["emb_jit"][:, 1:] / s_e, r["gru_jit"][:, 1:] / s_h,
                  r["diff_jit"][:, 1:] * a_scale]
@@ -184,10 +229,15 @@ def main(argv=None):
             if r["check_max_err"] > 1e-5:
                 raise SystemExit(f"recast check failed for {ck}: max |recast - observed| = "
                                  f"{r['check_max_err']:.3g}")
+            if r["split_max_err"] > 1e-3:
+                raise SystemExit(f"first-layer split check failed for {ck}: max |rebuilt - "
+                                 f"policy action| = {r['split_max_err']:.3g}")
             print(f"\n{ck}  level {r['level']}  {args.envs} envs x {args.steps} steps "
                   f"({time.time() - t0:.0f} s so far; recast check max err "
-                  f"{r['check_max_err']:.1e})")
-            heads = ["|e-e_free|/spread", "|h-h_free|/spread", "|a-a_free|/spread"]
+                  f"{r['check_max_err']:.1e}, split check {r['split_max_err']:.1e}); "
+                  f"actor's first layer: spread(W_h h) / spread(u) = {gru_share(r):.3f}")
+            heads = ["|e-e_free|/spread", "|h-h_free|/spread", "|Wh(h-hf)|/spr(u)",
+                     "|a-a_free|/spread"]
             if args.jitter > 0:
                 heads += ["|e-e_jit|/spread", "|h-h_jit|/spread", "|a-a_jit|/spread"]
             print(f"{'d_obs band':<16}{'steps':>7}{'|a-a_free|/std':>16}{'pts changed':>13}"

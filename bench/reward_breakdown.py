@@ -35,12 +35,12 @@ def check_level(level: float) -> None:
 
 
 def policy_and_env(checkpoint: str):
-    """``(env, params, policy_fn, policy_params, init_carry, layout_cfg, networks)`` for a
-    CPU probe of ``checkpoint``: the env its own saved config builds with the default
-    (training) params, its deterministic policy (as ``load_policy`` builds it), its
-    training layout config with the joystick episodes left out (goal-directed layouts
-    only), and the policy's :class:`~shc.agents.networks.Networks` (for probes that apply
-    parts of it)."""
+    """``(env, params, policy_fn, policy_params, init_carry, layout_cfg, networks,
+    obs_clip)`` for a CPU probe of ``checkpoint``: the env its own saved config builds with
+    the default (training) params, its deterministic policy (as ``load_policy`` builds it),
+    its training layout config with the joystick episodes left out (goal-directed layouts
+    only), and the policy's :class:`~shc.agents.networks.Networks` and observation clip
+    (for probes that apply parts of it)."""
     from shc import evaluate
     from shc.agents import load_networks
     from shc.agents.learner import make_policy_fn
@@ -52,7 +52,7 @@ def policy_and_env(checkpoint: str):
     layout_cfg = ml_collections.ConfigDict(env_cfg.layout.to_dict())
     layout_cfg.joystick_prob = 0.0
     return (env, env.default_params(), make_policy_fn(networks, obs_clip), pp,
-            networks.init_carry(()), layout_cfg, networks)
+            networks.init_carry(()), layout_cfg, networks, obs_clip)
 
 
 def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
@@ -66,7 +66,7 @@ def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
 
     if level is not None:
         check_level(level)
-    env, params, policy_fn, pp, carry0, layout_cfg, _ = policy_and_env(checkpoint)
+    env, params, policy_fn, pp, carry0, layout_cfg, *_ = policy_and_env(checkpoint)
 
     def one(key):
         def record(prev, st, alive):

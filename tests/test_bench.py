@@ -163,12 +163,19 @@ def test_lidar_sensitivity_counterfactual_is_exact():
     assert full["gru_jit"][0, 0] > 0.0 and free["gru_jit"][0, 0] > 0.0
     assert np.all(full["emb_jit"] > 0.0) and np.any(free["emb_jit"] > 0.0)
     assert np.all(np.isfinite(full["diff_jit"]))
+    # the first actor layer split by input block rebuilds the policy's action through the
+    # rest of the actor; its GRU block moves only where the GRU state does
+    assert free["split_max_err"] < 1e-4 and full["split_max_err"] < 1e-4
+    assert np.all(free["u_h_diff"] == 0.0) and full["u_h_diff"][0, 0] == 0.0
+    assert np.all((full["u_h_diff"] > 0.0) == (full["gru_diff"] > 0.0))
+    assert full["u_h"].shape == full["u"].shape == (1, 3, 512)
+    assert 0.0 < lidar_sensitivity.gru_share(full) < np.inf
     rows = lidar_sensitivity.table(full)
     assert [r[0] for r in rows] == [b[2] for b in lidar_sensitivity.BANDS]
     assert sum(r[1] for r in rows) == int(full["alive"][:, 1:].sum())
-    assert {len(r) for r in rows} == {2 + 5 + 3}
+    assert {len(r) for r in rows} == {2 + 6 + 3}
     no_control = {k: v for k, v in full.items() if not k.endswith("_jit")}
-    assert {len(r) for r in lidar_sensitivity.table(no_control)} == {2 + 5}
+    assert {len(r) for r in lidar_sensitivity.table(no_control)} == {2 + 6}
     assert math.isclose(lidar_sensitivity.spread(np.array([[[0.0, 0.0], [2.0, 0.0]]]),
                                                  np.array([[True, True]])), 1.0)
 
