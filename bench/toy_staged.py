@@ -29,9 +29,11 @@ per step over stage 2's first 20 steps and its last 20, the success rate at the 
 the toy analogue of the G1 probe: on 256 deterministic episodes a second copy of the policy
 (its own GRU carry) reads the same observations with every LiDAR point masked; over the
 alive steps with the hazard in sight, the RMS action difference in units of the action std,
-the GRU-state difference over the GRU state's spread, and the action std itself (the unit
-of the first). Measured (RESULTS.md): the warm start learns to act on the LiDAR too, later
-than from scratch, and the later the longer its blind stage.
+the GRU-state difference over the GRU state's spread, the action std itself (the unit
+of the first) and, as ``bench.lidar_sensitivity`` reports for the G1, the GRU block's share
+of the actor's first layer: spread(``W_h h``) / spread(``W_h h + W_p x + b``). Measured
+(RESULTS.md): the warm start learns to act on the LiDAR too, later than from scratch, and the
+later the longer its blind stage.
 """
 
 from __future__ import annotations
@@ -84,8 +86,9 @@ def _rollout(learner, state, key, envs: int):
     """Deterministic episodes, each driven by the real policy, beside a second copy that
     reads every observation with its LiDAR points masked: per step and env [T, envs] the
     action difference ("diff", RMS / std), the GRU-state difference ("gdiff", L2), the real
-    GRU state ("h", [T, envs, G]), "alive", "seen" (a valid point in the scan) and the
-    action std ("std")."""
+    GRU state ("h", [T, envs, G]), "alive", "seen" (a valid point in the scan), the
+    action std ("std") and the actor's first-layer GRU block and pre-activation ("u_h",
+    "u", [T, envs, hidden])."""
     env, nets = learner.env, learner.networks
     ps = learner.env_params
     clip = float(learner.cfg.agent.get("obs_clip", 5.0))
@@ -95,13 +98,22 @@ def _rollout(learner, state, key, envs: int):
         obs_n = norm_lib.normalize(normalizer, obs, clip)
         out, carry = nets.apply_step(params, obs_n, carry, jnp.zeros((envs,), jnp.float32),
                                      critics=False)
-        return out, carry
+        return out, carry, obs_n
+
+    layer = params["actor"]["hidden_0"]
+
+    def first_layer(h, obs_n):  # (W_h h, u): the GRU block and the pre-activation
+        g = h.shape[-1]
+        x = obs_n["proprio"].reshape((envs, -1))
+        u_h = h @ layer["kernel"][:g]
+        return u_h, u_h + x @ layer["kernel"][g:] + layer["bias"]
 
     def body(c, _):
         s, h, h_free, alive = c
-        out, h = act(s.obs, h)
+        out, h, obs_n = act(s.obs, h)
         blind = dict(s.obs, lidar_mask=jnp.zeros_like(s.obs["lidar_mask"]))
-        out_free, h_free = act(blind, h_free)
+        out_free, h_free, _ = act(blind, h_free)
+        u_h, u = first_layer(h["gru"], obs_n)
         sd = jnp.exp(out["log_std"])
         diff = jnp.sqrt(jnp.mean(((out["mean"] - out_free["mean"]) / sd) ** 2, axis=-1))
         gdiff = jnp.linalg.norm(h["gru"] - h_free["gru"], axis=-1)
@@ -109,7 +121,8 @@ def _rollout(learner, state, key, envs: int):
         nxt = jax.vmap(env.step, in_axes=(None, 0, 0))(ps, s, out["mean"])
         rec = {"diff": diff, "gdiff": gdiff, "h": h["gru"], "alive": alive,
                "seen": seen.astype(jnp.float32),
-               "std": jnp.mean(jnp.broadcast_to(sd, out["mean"].shape), axis=-1)}
+               "std": jnp.mean(jnp.broadcast_to(sd, out["mean"].shape), axis=-1),
+               "u_h": u_h, "u": u}
         return (nxt, h, h_free, alive * (1.0 - nxt.done)), rec
 
     s0 = jax.vmap(env.reset, in_axes=(None, 0))(ps, jax.random.split(key, envs))
@@ -121,14 +134,14 @@ def _rollout(learner, state, key, envs: int):
 
 def probe(learner, state, key, envs: int = 256):
     """The masked-LiDAR probe (:func:`_rollout`): (action diff RMS / std, GRU diff / GRU
-    spread, the action std), means over the alive steps in sight of the hazard (a valid
-    point); NaNs if the hazard is never in sight."""
+    spread, the action std, spread(W_h h) / spread(u)), over the alive steps in sight of
+    the hazard (a valid point); NaNs if the hazard is never in sight."""
     rec = _rollout(learner, state, key, envs)
     m = (rec["alive"] * rec["seen"]) > 0
     if not m.any():
-        return float("nan"), float("nan"), float("nan")  # the hazard never in sight
+        return (float("nan"),) * 4  # the hazard never in sight
     return (float(rec["diff"][m].mean()), float(rec["gdiff"][m].mean()) / spread(rec["h"], m),
-            float(rec["std"][m].mean()))
+            float(rec["std"][m].mean()), spread(rec["u_h"], m) / spread(rec["u"], m))
 
 
 def reinit_gru_rows(params, fresh, h_ref):
@@ -154,7 +167,7 @@ def _copy(tree):
 
 def run_seed(seed: int, stage1: int, stage2: int, far: float, arms=ARMS, log=print) -> dict:
     """Stage 1 once, then each arm's stage 2 from the same seed; ``{arm: {"first",
-    "last", "success", "act", "gru", "std"}}`` (see the module doc)."""
+    "last", "success", "act", "gru", "std", "share"}}`` (see the module doc)."""
     key = jax.random.PRNGKey(seed)
     cfg1 = toy_config(1, far=far)
     l1 = learner_lib.make_learner(ToyEnv(cfg1.env), cfg1)
@@ -174,7 +187,7 @@ def run_seed(seed: int, stage1: int, stage2: int, far: float, arms=ARMS, log=pri
             _, hz, su = train(lb, lb.init(jax.random.fold_in(key, 2)), stage2)
             out[arm] = {"first": hz[:20].mean(), "last": hz[-20:].mean(),
                         "success": _nanmean(su[-20:]), "act": np.nan, "gru": np.nan,
-                        "std": np.nan}
+                        "std": np.nan, "share": np.nan}
             continue
         s = l2.init(jax.random.fold_in(key, 2))
         if arm in ("warm", "warm_fresh_norm"):
@@ -185,10 +198,10 @@ def run_seed(seed: int, stage1: int, stage2: int, far: float, arms=ARMS, log=pri
             s = s.replace(normalizer=_copy(s1.normalizer))
         t0 = time.time()
         s, hz, su = train(l2, s, stage2)
-        act, gru, std = probe(l2, s, jax.random.fold_in(key, 3))
+        act, gru, std, share = probe(l2, s, jax.random.fold_in(key, 3))
         out[arm] = {"first": hz[:20].mean(), "last": hz[-20:].mean(),
                     "success": _nanmean(su[-20:]), "act": act, "gru": gru,
-                    "std": std}
+                    "std": std, "share": share}
         log(f"seed {seed} {arm:16s} ({time.time() - t0:.0f} s): " + ", ".join(
             f"{k} {v:.3f}" for k, v in out[arm].items()))
     return out
@@ -203,10 +216,11 @@ def main(argv=None):
     ap.add_argument("--arms", nargs="+", default=list(ARMS), choices=ARMS)
     args = ap.parse_args(argv)
     res = {s: run_seed(s, args.stage1, args.stage2, args.far, args.arms) for s in args.seeds}
-    cols = ("first", "last", "success", "act", "gru", "std")
+    cols = ("first", "last", "success", "act", "gru", "std", "share")
     print(f"\n{'arm':16s} " + " ".join(f"{c:>9s}" for c in cols)
           + "   (hazard cost/step over stage 2's first / last 20 steps; success over the last"
-          " 20; LiDAR-masked copy: action diff / std, GRU diff / spread; the action std)")
+          " 20; LiDAR-masked copy: action diff / std, GRU diff / spread; the action std;"
+          " the GRU block's share of the actor's first layer)")
     for arm in args.arms:
         vals = [np.mean([res[s][arm][c] for s in args.seeds]) for c in cols]
         print(f"{arm:16s} " + " ".join(f"{v:9.3f}" for v in vals)

@@ -207,14 +207,15 @@ def test_toy_staged_probe_and_arms():
     assert all(np.isnan(toy_staged.probe(l1, l1.init(key), key, envs=8)))
     cfg2 = toy_staged.toy_config(2)
     l2 = learner_lib.make_learner(ToyEnv(cfg2.env), cfg2)
-    act, gru, std = toy_staged.probe(l2, l2.init(key), key, envs=8)
-    assert act > 0.0 and gru > 0.0
+    act, gru, std, share = toy_staged.probe(l2, l2.init(key), key, envs=8)
+    assert act > 0.0 and gru > 0.0 and 0.0 < share < np.inf
     assert math.isclose(std, math.exp(cfg2.agent.network.init_log_std), rel_tol=1e-5)
     res = toy_staged.run_seed(0, stage1=1, stage2=1, far=5.0,
                               arms=("warm", "warm_reinit", "blind"), log=lambda s: None)
     assert set(res) == {"warm", "warm_reinit", "blind"} and np.isnan(res["blind"]["act"])
     for arm in ("warm", "warm_reinit"):
-        assert all(np.isfinite(res[arm][k]) for k in ("first", "last", "act", "gru", "std"))
+        assert all(np.isfinite(res[arm][k])
+                   for k in ("first", "last", "act", "gru", "std", "share"))
 
 
 def test_toy_staged_reinit_keeps_the_layer_at_the_reference_state():
