@@ -73,7 +73,7 @@ def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
     tells information from the GRU's own sensitivity to any change of its input."""
     from bench.reward_breakdown import check_level, policy_and_env
     from shc.agents import normalizer as norm_lib
-    from shc.agents.networks import ACTIVATIONS, ChunkedPointEncoder
+    from shc.agents.networks import ChunkedPointEncoder
     from shc.envs import scenarios
 
     levels = [float(x) for x in levels]
@@ -90,20 +90,12 @@ def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
     enc = ChunkedPointEncoder(tuple(net.point_hidden), net.lidar_embed, net.activation,
                               chunk=int(net.encoder_chunk), dtype=str(net.encoder_dtype))
     actor = pp["params"]["actor"]
-    n_hidden = len(tuple(net.actor_hidden))
     g = int(net.gru_size)
-    act_fn = ACTIVATIONS[net.activation]
 
     def first_layer(obs, h):  # (W_h h, W_p x): the actor's first layer, split by input block
         x = norm_lib.normalize(pp["normalizer"], obs, obs_clip)["proprio"]
         w = actor["hidden_0"]["kernel"]
         return h @ w[:g], jnp.reshape(x, (-1,)).astype(w.dtype) @ w[g:]
-
-    def actor_from(u):  # the action from the first layer's pre-activation u
-        x = act_fn(u)
-        for i in range(1, n_hidden):
-            x = act_fn(x @ actor[f"hidden_{i}"]["kernel"] + actor[f"hidden_{i}"]["bias"])
-        return x @ actor["out"]["kernel"] + actor["out"]["bias"]
 
     def embed(obs):  # the actor's embedding of one scan (the points are not normalized)
         return enc.apply({"params": pp["params"]["point_encoder"]}, obs["lidar"][None],
@@ -136,7 +128,7 @@ def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
             u_h, u_p = first_layer(st.obs, n_carry["gru"])
             u_h_cf, _ = first_layer(obs_cf, n_carry_cf["gru"])
             u = u_h + u_p + actor["hidden_0"]["bias"]
-            split_err = jnp.max(jnp.abs(actor_from(u) - a))
+            split_err = jnp.max(jnp.abs(actor_from(actor, u, net.activation) - a))
             rec = dict(d_obs=st.metrics["d_obs"], diff=diff, alive=alive,
                        changed=changed, err=jnp.where(alive, err, 0.0), act=a / std, emb=e,
                        emb_diff=jnp.linalg.norm(e - embed(obs_cf)), gru=n_carry["gru"],
@@ -167,6 +159,20 @@ def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
         out.append(dict(r, level=level, check_max_err=float(np.max(rec["err"])),
                         split_max_err=float(np.max(rec["split_err"]))))
     return out
+
+
+def actor_from(actor, u, activation: str):
+    """The actor MLP's output (the action mean) from its first layer's pre-activation ``u``
+    [..., hidden_0]: the rest of :class:`shc.agents.networks.MLP` with ``actor``'s params."""
+    from shc.agents.networks import ACTIVATIONS
+
+    act = ACTIVATIONS[activation]
+    x = act(u)
+    i = 1
+    while f"hidden_{i}" in actor:
+        x = act(x @ actor[f"hidden_{i}"]["kernel"] + actor[f"hidden_{i}"]["bias"])
+        i += 1
+    return x @ actor["out"]["kernel"] + actor["out"]["bias"]
 
 
 def spread(x: np.ndarray, alive: np.ndarray) -> float:

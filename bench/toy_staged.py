@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bench.lidar_sensitivity import spread
+from bench.lidar_sensitivity import actor_from, spread
 from configs import g1 as g1_configs
 from shc.agents import learner as learner_lib
 from shc.agents import normalizer as norm_lib
@@ -87,8 +87,9 @@ def _rollout(learner, state, key, envs: int):
     reads every observation with its LiDAR points masked: per step and env [T, envs] the
     action difference ("diff", RMS / std), the GRU-state difference ("gdiff", L2), the real
     GRU state ("h", [T, envs, G]), "alive", "seen" (a valid point in the scan), the
-    action std ("std") and the actor's first-layer GRU block and pre-activation ("u_h",
-    "u", [T, envs, hidden])."""
+    action std ("std"), the actor's first-layer GRU block and pre-activation ("u_h",
+    "u", [T, envs, hidden]) and the largest |action rebuilt from u - action| ("split_err",
+    [T], must be ~0)."""
     env, nets = learner.env, learner.networks
     ps = learner.env_params
     clip = float(learner.cfg.agent.get("obs_clip", 5.0))
@@ -101,6 +102,7 @@ def _rollout(learner, state, key, envs: int):
         return out, carry, obs_n
 
     layer = params["actor"]["hidden_0"]
+    act_name = str(learner.cfg.agent.network.activation)
 
     def first_layer(h, obs_n):  # (W_h h, u): the GRU block and the pre-activation
         g = h.shape[-1]
@@ -122,7 +124,8 @@ def _rollout(learner, state, key, envs: int):
         rec = {"diff": diff, "gdiff": gdiff, "h": h["gru"], "alive": alive,
                "seen": seen.astype(jnp.float32),
                "std": jnp.mean(jnp.broadcast_to(sd, out["mean"].shape), axis=-1),
-               "u_h": u_h, "u": u}
+               "u_h": u_h, "u": u, "split_err": jnp.max(jnp.abs(
+                   actor_from(params["actor"], u, act_name) - out["mean"]))}
         return (nxt, h, h_free, alive * (1.0 - nxt.done)), rec
 
     s0 = jax.vmap(env.reset, in_axes=(None, 0))(ps, jax.random.split(key, envs))

@@ -209,6 +209,8 @@ def test_toy_staged_probe_and_arms():
     l2 = learner_lib.make_learner(ToyEnv(cfg2.env), cfg2)
     act, gru, std, share = toy_staged.probe(l2, l2.init(key), key, envs=8)
     assert act > 0.0 and gru > 0.0 and 0.0 < share < np.inf
+    # the share's split of the first layer rebuilds the actor's action
+    assert toy_staged._rollout(l2, l2.init(key), key, 8)["split_err"].max() < 1e-5
     assert math.isclose(std, math.exp(cfg2.agent.network.init_log_std), rel_tol=1e-5)
     res = toy_staged.run_seed(0, stage1=1, stage2=1, far=5.0,
                               arms=("warm", "warm_reinit", "blind"), log=lambda s: None)
