@@ -90,12 +90,6 @@ def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
     enc = ChunkedPointEncoder(tuple(net.point_hidden), net.lidar_embed, net.activation,
                               chunk=int(net.encoder_chunk), dtype=str(net.encoder_dtype))
     actor = pp["params"]["actor"]
-    g = int(net.gru_size)
-
-    def first_layer(obs, h):  # (W_h h, W_p x): the actor's first layer, split by input block
-        x = norm_lib.normalize(pp["normalizer"], obs, obs_clip)["proprio"]
-        w = actor["hidden_0"]["kernel"]
-        return h @ w[:g], jnp.reshape(x, (-1,)).astype(w.dtype) @ w[g:]
 
     def embed(obs):  # the actor's embedding of one scan (the points are not normalized)
         return enc.apply({"params": pp["params"]["point_encoder"]}, obs["lidar"][None],
@@ -125,9 +119,9 @@ def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
             alive = ~done
             diff = jnp.sqrt(jnp.mean(((a - a_cf) / std) ** 2))
             e = embed(st.obs)
-            u_h, u_p = first_layer(st.obs, n_carry["gru"])
-            u_h_cf, _ = first_layer(obs_cf, n_carry_cf["gru"])
-            u = u_h + u_p + actor["hidden_0"]["bias"]
+            x = norm_lib.normalize(pp["normalizer"], st.obs, obs_clip)["proprio"]
+            u_h, u = first_layer(actor, n_carry["gru"], x)
+            u_h_cf, _ = first_layer(actor, n_carry_cf["gru"], x)  # same proprio in both
             split_err = jnp.max(jnp.abs(actor_from(actor, u, net.activation) - a))
             rec = dict(d_obs=st.metrics["d_obs"], diff=diff, alive=alive,
                        changed=changed, err=jnp.where(alive, err, 0.0), act=a / std, emb=e,
@@ -159,6 +153,17 @@ def sensitivity(checkpoint: str, levels, envs: int = 4, steps: int = 250,
         out.append(dict(r, level=level, check_max_err=float(np.max(rec["err"])),
                         split_max_err=float(np.max(rec["split_err"]))))
     return out
+
+
+def first_layer(actor, h, proprio):
+    """The actor's first layer split by input block: ``(W_h h, u)``, its GRU block and its
+    pre-activation ``u = W_h h + W_p x + b`` for GRU state ``h`` [..., G] and normalized
+    proprio history ``proprio`` [..., H, F] (flattened as the actor flattens it)."""
+    w = actor["hidden_0"]["kernel"]
+    g = h.shape[-1]
+    x = jnp.reshape(proprio, jnp.shape(proprio)[:-2] + (-1,)).astype(w.dtype)
+    u_h = h @ w[:g]
+    return u_h, u_h + x @ w[g:] + actor["hidden_0"]["bias"]
 
 
 def actor_from(actor, u, activation: str):

@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bench.lidar_sensitivity import actor_from, spread
+from bench.lidar_sensitivity import actor_from, first_layer, spread
 from configs import g1 as g1_configs
 from shc.agents import learner as learner_lib
 from shc.agents import normalizer as norm_lib
@@ -101,21 +101,14 @@ def _rollout(learner, state, key, envs: int):
                                      critics=False)
         return out, carry, obs_n
 
-    layer = params["actor"]["hidden_0"]
     act_name = str(learner.cfg.agent.network.activation)
-
-    def first_layer(h, obs_n):  # (W_h h, u): the GRU block and the pre-activation
-        g = h.shape[-1]
-        x = obs_n["proprio"].reshape((envs, -1))
-        u_h = h @ layer["kernel"][:g]
-        return u_h, u_h + x @ layer["kernel"][g:] + layer["bias"]
 
     def body(c, _):
         s, h, h_free, alive = c
         out, h, obs_n = act(s.obs, h)
         blind = dict(s.obs, lidar_mask=jnp.zeros_like(s.obs["lidar_mask"]))
         out_free, h_free, _ = act(blind, h_free)
-        u_h, u = first_layer(h["gru"], obs_n)
+        u_h, u = first_layer(params["actor"], h["gru"], obs_n["proprio"])
         sd = jnp.exp(out["log_std"])
         diff = jnp.sqrt(jnp.mean(((out["mean"] - out_free["mean"]) / sd) ** 2, axis=-1))
         gdiff = jnp.linalg.norm(h["gru"] - h_free["gru"], axis=-1)
