@@ -21,7 +21,10 @@ Arms, each trained for ``--stage2`` steps of stage 2 with the same seed:
 from stage 1, as ``train.init_from`` does), ``warm_fresh_norm`` (the parameters only) and
 ``warm_reinit`` (as ``warm``, but the rows of the actor's first layer that read the GRU
 state are reset to their fresh initialization, the bias shifted so that at stage 1's mean
-GRU state the layer's output is unchanged: :func:`reinit_gru_rows`).
+GRU state the layer's output is unchanged: :func:`reinit_gru_rows`) and ``warm_std_floor``
+(as ``warm``, with every action std raised to at least a fresh network's, as
+``train.init_std_floor`` does: does the stage-1 policy's narrower exploration noise hold
+the warm start back?).
 A learner without LiDAR gives the cost of one fixed detour (``blind``).
 
 Printed per arm (means over seeds; each seed's last-20 cost after them): the hazard cost
@@ -48,10 +51,11 @@ import numpy as np
 from bench.lidar_sensitivity import actor_from, first_layer, spread
 from configs import g1 as g1_configs
 from shc.agents import learner as learner_lib
+from shc.agents import networks as nets_lib
 from shc.agents import normalizer as norm_lib
 from shc.envs.toy import ToyEnv
 
-ARMS = ("scratch", "warm", "warm_fresh_norm", "warm_reinit", "blind")
+ARMS = ("scratch", "warm", "warm_fresh_norm", "warm_reinit", "warm_std_floor", "blind")
 
 
 def toy_config(stage: int, lidar: bool = True, far: float = 5.0):
@@ -186,11 +190,14 @@ def run_seed(seed: int, stage1: int, stage2: int, far: float, arms=ARMS, log=pri
                         "std": np.nan, "share": np.nan}
             continue
         s = l2.init(jax.random.fold_in(key, 2))
-        if arm in ("warm", "warm_fresh_norm"):
+        if arm in ("warm", "warm_fresh_norm", "warm_std_floor"):
             s = s.replace(params=_copy(s1.params))
+        if arm == "warm_std_floor":
+            floor = float(np.exp(cfg2.agent.network.init_log_std))
+            s = s.replace(params=nets_lib.raise_action_std(s.params, floor)[0])
         if arm == "warm_reinit":
             s = s.replace(params=reinit_gru_rows(_copy(s1.params), s.params, h_ref))
-        if arm in ("warm", "warm_reinit"):
+        if arm in ("warm", "warm_reinit", "warm_std_floor"):
             s = s.replace(normalizer=_copy(s1.normalizer))
         t0 = time.time()
         s, hz, su = train(l2, s, stage2)

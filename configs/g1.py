@@ -126,6 +126,8 @@ def _train(**kw) -> ml_collections.ConfigDict:
                                   # learning rate, Lagrange multipliers, curriculum levels;
                                   # an export holds them if written with export_critics);
                                   # Adam's moments and the envs start fresh
+    t.init_std_floor = 0.0        # with init_from: raise each action std below this to it
+                                  # (the source's exploration noise back up; 0: keep it)
     t.num_devices = 0             # devices of the data-parallel mesh (0: all, of all hosts);
                                   # num_envs is global and must divide by num_devices *
                                   # agent.num_minibatches

@@ -253,6 +253,7 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
     Multi-process (after ``jax.distributed.initialize``): every process calls it; only
     process 0 logs and writes files."""
     from shc.agents import checkpoint as ckpt_lib
+    from shc.agents import networks as nets_lib
     from shc.agents.learner import make_learner
 
     t = cfg.train
@@ -279,6 +280,12 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
     init_continue = bool(t.get("init_continue", False))
     if init_continue and not str(t.get("init_from", "")):
         raise ValueError("train.init_continue=True needs train.init_from (the run to continue)")
+    std_floor = float(t.get("init_std_floor", 0.0))
+    if std_floor < 0:
+        raise ValueError(f"train.init_std_floor must be >= 0 (0: off), got {std_floor}")
+    if std_floor and not str(t.get("init_from", "")):
+        raise ValueError("train.init_std_floor needs train.init_from (the policy whose action "
+                         "std it raises)")
     if ckpt.latest_step() is not None:
         template = jax.eval_shape(learner.init, key)
         state = ckpt.restore(template, cfg, learner.spec, shardings=learner.state_shardings)
@@ -308,6 +315,13 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
                     "Lagrange multipliers, curriculum statistics; Adam's moments and the "
                     "envs fresh)")
                 state = _resumed_learning_rate(state, cfg, log)  # as on an exact resume
+            if std_floor > 0:
+                before = float(np.mean(np.exp(state.params["log_std"])))
+                params, raised = nets_lib.raise_action_std(state.params, std_floor)
+                state = state.replace(params=params)
+                log(f"action std floor {std_floor:g}: {raised} of {params['log_std'].size} stds "
+                    f"raised (mean {before:.3f} -> "
+                    f"{float(np.mean(np.exp(params['log_std']))):.3f})")
 
     if main_proc:
         close_killed_chunk(workdir, ckpt.latest_step(), log)
@@ -347,7 +361,8 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
                                    if sps_windows else None),
                "peak_mem_gib": None if mem is None else round(mem, 2),
                "stopped_by_signal": stopped_by_signal, "killed": killed,
-               "init_from": init_from, "init_continue": bool(init_from) and init_continue}
+               "init_from": init_from, "init_continue": bool(init_from) and init_continue,
+               "init_std_floor": std_floor if init_from else 0.0}
         for k in CHUNK_METRICS + tuple(f"rollout/cost/{n}" for n in learner.cost_names):
             v = last_m.get(k)
             rec[k] = round(v, 5) if v is not None and math.isfinite(v) else None

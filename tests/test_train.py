@@ -270,6 +270,30 @@ def test_continue_a_run_from_its_export(tmp_path):
         cfg2.train.init_from = ""
     with pytest.raises(ValueError, match="init_continue=True needs train.init_from"):
         train_lib.train(cfg2, str(tmp_path / "four"), log=lambda m: None)
+    # train.init_std_floor raises the warm start's action stds below it to it (here the
+    # median, so some are raised and some are not); the other parameters are the source's
+    a_log = np.asarray(a.params["log_std"])
+    floor = float(np.median(np.exp(a_log)))
+    lo = np.log(floor).astype(a_log.dtype)
+    raised = int(np.sum(a_log < lo))
+    assert 0 < raised < a_log.size
+    with cfg2.unlocked():
+        cfg2.train.init_from, cfg2.train.init_std_floor = marked, floor
+    lines = []
+    f = train_lib.train(copy.deepcopy(cfg2), str(tmp_path / "seven"), log=lines.append)
+    np.testing.assert_array_equal(np.asarray(f.params["log_std"]), np.maximum(a_log, lo))
+    _leaves_equal({k: v for k, v in f.params.items() if k != "log_std"},
+                  {k: v for k, v in a.params.items() if k != "log_std"})
+    assert any(x.startswith(f"action std floor {floor:g}: {raised} of {a_log.size} stds raised")
+               for x in lines), lines
+    with cfg2.unlocked():
+        cfg2.train.init_std_floor = -0.1
+    with pytest.raises(ValueError, match="init_std_floor must be >= 0"):
+        train_lib.train(copy.deepcopy(cfg2), str(tmp_path / "eight"), log=lambda m: None)
+    with cfg2.unlocked():
+        cfg2.train.init_from, cfg2.train.init_continue, cfg2.train.init_std_floor = "", False, 0.5
+    with pytest.raises(ValueError, match="init_std_floor needs train.init_from"):
+        train_lib.train(cfg2, str(tmp_path / "nine"), log=lambda m: None)
 
 
 def test_resume_takes_the_curriculum_settings_from_the_config():
