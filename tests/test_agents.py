@@ -605,3 +605,19 @@ def test_toy_env_vmaps_and_lidar_mask():
     assert not bool(jnp.any(states.obs["lidar_mask"][:, env.num_points:]))
     states = jax.jit(jax.vmap(env.step, in_axes=(None, 0, 0)))(params, states, jnp.ones((4, 2)))
     assert states.reward.shape == (4,) and states.cost.shape == (4, 2)
+
+
+def test_raise_action_std_floors_the_log_std_only():
+    # train.init_std_floor: stds below the floor become the floor, the others and every
+    # other parameter stay; the count is of those raised (one equal to it is not).
+    from shc.agents.networks import raise_action_std
+
+    actor = {"out": {"bias": np.ones(2, np.float32)}}
+    params = {"log_std": np.log(np.float32([0.1, 0.5, 0.9])).astype(np.float32), "actor": actor}
+    out, raised = raise_action_std(params, 0.5)
+    np.testing.assert_allclose(np.exp(np.asarray(out["log_std"])), [0.5, 0.5, 0.9], rtol=1e-6)
+    assert raised == 1 and out["actor"] is actor
+    np.testing.assert_array_equal(np.asarray(params["log_std"])[1:],
+                                  np.asarray(out["log_std"])[1:])
+    with pytest.raises(ValueError, match="must be > 0"):
+        raise_action_std(params, 0.0)

@@ -213,9 +213,11 @@ def test_toy_staged_probe_and_arms():
     assert toy_staged._rollout(l2, l2.init(key), key, 8)["split_err"].max() < 1e-5
     assert math.isclose(std, math.exp(cfg2.agent.network.init_log_std), rel_tol=1e-5)
     res = toy_staged.run_seed(0, stage1=1, stage2=1, far=5.0,
-                              arms=("warm", "warm_reinit", "blind"), log=lambda s: None)
-    assert set(res) == {"warm", "warm_reinit", "blind"} and np.isnan(res["blind"]["act"])
-    for arm in ("warm", "warm_reinit"):
+                              arms=("warm", "warm_reinit", "warm_std_floor", "blind"),
+                              log=lambda s: None)
+    assert set(res) == {"warm", "warm_reinit", "warm_std_floor", "blind"}
+    assert np.isnan(res["blind"]["act"])
+    for arm in ("warm", "warm_reinit", "warm_std_floor"):
         assert all(np.isfinite(res[arm][k])
                    for k in ("first", "last", "act", "gru", "std", "share"))
 
