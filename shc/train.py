@@ -318,6 +318,8 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
             if std_floor > 0:
                 before = float(np.mean(np.exp(state.params["log_std"])))
                 params, raised = nets_lib.raise_action_std(state.params, std_floor)
+                old = state.params["log_std"]  # placed as before (any device count)
+                params["log_std"] = parallel.put(np.asarray(params["log_std"]), old.sharding)
                 state = state.replace(params=params)
                 log(f"action std floor {std_floor:g}: {raised} of {params['log_std'].size} stds "
                     f"raised (mean {before:.3f} -> "
