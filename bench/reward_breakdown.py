@@ -3,6 +3,7 @@ training curriculum's obstacle layouts at a given level.
 
     python -m bench.reward_breakdown --checkpoint training/locomotion/policy [--envs 4] [--steps 200]
     python -m bench.reward_breakdown --checkpoint training/locomotion/policy --level 0.5
+    python -m bench.reward_breakdown --checkpoint training/p3o_cbf/policy --sample --std-floor 0.3
 
 Runs ``--envs`` joystick episodes (``scenarios.joystick_layout``, the env samples the
 commands) of ``--steps`` control steps with the deterministic policy, or with ``--level L``
@@ -15,7 +16,10 @@ how each episode ended (fall, collision, goal reached). It shows which terms a p
 earns and pays, e.g. whether it is penalized for short steps (``feet_air_time`` < 0), and,
 with ``--level``, what the costs and comfort terms of an obstacle stage start at for a
 given policy. The env's default (training) params: randomized dynamics, pushes and
-sensor noise. A CPU diagnostic: 4 envs x 200 steps compile and run in ~40 s on 2 cores.
+sensor noise. ``--sample`` draws the actions from the policy's Gaussian as training does
+(``--std-floor S`` raising its stds to at least S first, as ``train.init_std_floor`` does),
+to see what a training run's exploration noise costs, e.g. in falls. A CPU diagnostic:
+4 envs x 200 steps compile and run in ~40 s on 2 cores.
 """
 
 from __future__ import annotations
@@ -55,18 +59,55 @@ def policy_and_env(checkpoint: str):
             networks.init_carry(()), layout_cfg, networks, obs_clip)
 
 
+def sampling_policy_fn(networks, obs_clip: float, std_floor: float = 0.0):
+    """The policy as training runs it: ``policy(params, carry, obs) -> (action, carry)``
+    with the action drawn from the actor's Gaussian (``mean + std * noise``) and the
+    random key in ``carry["key"]``; with ``std_floor`` > 0 each std below it is raised to
+    it first (``train.init_std_floor``). Same params and carry as ``make_policy_fn``'s,
+    plus that key."""
+    import jax.numpy as jnp
+
+    from shc.agents import normalizer as norm_lib
+    from shc.agents.networks import raise_action_std
+
+    def policy(params, carry, obs):
+        p = params["params"]
+        if std_floor > 0:
+            p = raise_action_std(p, std_floor)[0]
+        obs_n = norm_lib.normalize(params["normalizer"], obs, obs_clip)
+        batch = jnp.shape(obs["proprio"])[:-2]
+        net_carry = {k: v for k, v in carry.items() if k != "key"}
+        out, net_carry = networks.apply_step(p, obs_n, net_carry, jnp.zeros(batch, jnp.float32),
+                                             critics=False)
+        key, k = jax.random.split(carry["key"])
+        noise = jax.random.normal(k, out["mean"].shape, out["mean"].dtype)
+        return out["mean"] + jnp.exp(out["log_std"]) * noise, dict(net_carry, key=key)
+
+    return policy
+
+
 def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
-              level: float | None = None) -> dict:
+              level: float | None = None, sample: bool = False,
+              std_floor: float = 0.0) -> dict:
     """{"alive_steps": [envs], "falls": [envs], "collisions": [envs], "reached": [envs],
     "terms": {name: (term, scale * term)}, "costs": {name: mean}, "base_acc": {"norm_xy",
     "positive_part_fixed_dirs"} (m/s^2)} over the alive steps of
-    ``envs`` joystick episodes (``level`` None) or training layouts at difficulty ``level``."""
+    ``envs`` joystick episodes (``level`` None) or training layouts at difficulty ``level``,
+    with the deterministic policy, or with ``sample`` the actions drawn as in training
+    (:func:`sampling_policy_fn`, ``std_floor`` raising its stds)."""
     from shc import evaluate
     from shc.envs import scenarios
 
     if level is not None:
         check_level(level)
-    env, params, policy_fn, pp, carry0, layout_cfg, *_ = policy_and_env(checkpoint)
+    if std_floor and not sample:
+        raise ValueError("an action std floor only matters with sampled actions (--sample)")
+    if std_floor < 0:
+        raise ValueError(f"the action std floor must be >= 0, got {std_floor}")
+    env, params, policy_fn, pp, carry0, layout_cfg, networks, obs_clip = policy_and_env(
+        checkpoint)
+    if sample:
+        policy_fn = sampling_policy_fn(networks, obs_clip, std_floor)
 
     def one(key):
         def record(prev, st, alive):
@@ -76,13 +117,14 @@ def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
                         reached=alive & (m["success"] > 0), vel_xy=st.data.qvel[:2],
                         **{k: v for k, v in m.items() if k.startswith(("reward/", "cost/"))})
 
-        k_layout, key = jax.random.split(key)
+        k_layout, k_act, key = jax.random.split(key, 3)
+        carry = dict(carry0, key=k_act) if sample else carry0
         if level is None:
             layout = scenarios.joystick_layout(k_layout, env.slot_kinds)
         else:
             layout = scenarios.training_layout(k_layout, env.slot_kinds, layout_cfg, level)
         state = env.reset_to_layout(params, key, layout)
-        return evaluate.frozen_rollout(env, params, policy_fn, pp, carry0, state, steps,
+        return evaluate.frozen_rollout(env, params, policy_fn, pp, carry, state, steps,
                                         steps, record)
 
     rec = jax.device_get(jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(seed),
@@ -125,10 +167,20 @@ def main(argv=None) -> int:
     ap.add_argument("--level", type=float, default=None,
                     help="curriculum difficulty in [0, 1]: goal episodes on training layouts "
                          "(default: flat-ground joystick episodes)")
+    ap.add_argument("--sample", action="store_true",
+                    help="draw the actions from the policy's Gaussian, as training does "
+                         "(default: its mean)")
+    ap.add_argument("--std-floor", type=float, default=0.0,
+                    help="with --sample: raise each action std below this to it "
+                         "(train.init_std_floor)")
     args = ap.parse_args(argv)
     t0 = time.time()
-    out = breakdown(args.checkpoint, args.envs, args.steps, args.seed, args.level)
+    out = breakdown(args.checkpoint, args.envs, args.steps, args.seed, args.level,
+                    args.sample, args.std_floor)
     kind = "joystick episodes" if args.level is None else f"level-{args.level:g} layouts"
+    if args.sample:
+        kind += (", sampled actions" + (f" (std floor {args.std_floor:g})"
+                                        if args.std_floor else ""))
     print(f"{args.envs} {kind} x {args.steps} steps ({time.time() - t0:.0f} s): "
           f"steps alive {out['alive_steps']}, falls {out['falls']}, "
           f"collisions {out['collisions']}, goals {out['reached']}")

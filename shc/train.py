@@ -321,8 +321,8 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
                 old = state.params["log_std"]  # placed as before (any device count)
                 params["log_std"] = parallel.put(np.asarray(params["log_std"]), old.sharding)
                 state = state.replace(params=params)
-                log(f"action std floor {std_floor:g}: {raised} of {params['log_std'].size} stds "
-                    f"raised (mean {before:.3f} -> "
+                log(f"action std floor {std_floor:g}: {int(raised)} of "
+                    f"{params['log_std'].size} stds raised (mean {before:.3f} -> "
                     f"{float(np.mean(np.exp(params['log_std']))):.3f})")
 
     if main_proc:

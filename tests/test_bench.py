@@ -132,6 +132,45 @@ def test_reward_breakdown_rejects_a_level_outside_the_curriculum():
 
     with pytest.raises(ValueError, match="level"):
         reward_breakdown.breakdown("unused", level=1.5)
+    with pytest.raises(ValueError, match="only matters with sampled actions"):
+        reward_breakdown.breakdown("unused", std_floor=0.3)
+
+
+def test_sampling_policy_draws_around_the_mean_with_the_floored_std():
+    # bench.reward_breakdown --sample: the actions are the deterministic policy's mean plus
+    # Gaussian noise of the actor's std, floored where --std-floor says; over 4,096 copies
+    # of one observation the noise's mean is ~0 and its std per action what it should be.
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from bench import reward_breakdown
+    from configs import g1 as g1_configs
+    from shc.agents import learner as learner_lib
+    from shc.envs.toy import ToyEnv
+
+    cfg = g1_configs.get_config("toy")
+    env = ToyEnv(cfg.env)
+    learner = learner_lib.make_learner(env, cfg)
+    state = learner.init(jax.random.PRNGKey(0))
+    log_std = np.log(np.float32([0.2, 0.9]))
+    params = {"params": dict(state.params, log_std=jnp.asarray(log_std)),
+              "normalizer": state.normalizer}
+    n = 4096
+    obs = jax.vmap(env.reset, in_axes=(None, 0))(env.default_params(),
+                                                 jax.random.split(jax.random.PRNGKey(1), 1)).obs
+    obs = jax.tree.map(lambda x: jnp.repeat(x, n, axis=0), obs)
+    carry = learner.networks.init_carry((n,))
+    mean, _ = learner_lib.make_policy_fn(learner.networks)(params, carry, obs)
+    for floor, want in ((0.0, [0.2, 0.9]), (0.5, [0.5, 0.9])):
+        policy = reward_breakdown.sampling_policy_fn(learner.networks, 5.0, floor)
+        keys = jax.random.split(jax.random.PRNGKey(2), n)
+        action, c2 = jax.jit(jax.vmap(policy, in_axes=(None, 0, 0)))(
+            params, dict(carry, key=keys), obs)
+        noise = np.asarray(action - mean)
+        np.testing.assert_allclose(noise.std(0), want, rtol=0.05)
+        assert np.all(np.abs(noise.mean(0)) < 0.05)
+        assert not np.array_equal(np.asarray(c2["key"]), np.asarray(keys))  # key advanced
 
 
 def test_lidar_sensitivity_counterfactual_is_exact():

@@ -341,14 +341,14 @@ def actor_params(params: Mapping[str, Any]) -> dict:
 
 def raise_action_std(params: Mapping[str, Any], floor: float) -> tuple[dict, int]:
     """``params`` with each action std below ``floor`` raised to it (``log_std`` set to
-    ``log(floor)`` where it was lower; the rest unchanged), and how many were raised.
-    ``train.init_std_floor``: a warm start's exploration noise back up (bench.toy_staged)."""
+    ``log(floor)`` where it was lower; the rest unchanged), and how many were raised
+    (int32 []; jittable). ``train.init_std_floor``: a warm start's exploration noise back
+    up (bench.toy_staged)."""
     if not floor > 0:
         raise ValueError(f"action std floor must be > 0, got {floor}")
     log_std = jnp.asarray(params["log_std"])
     lo = jnp.asarray(np.log(floor), log_std.dtype)
-    raised = int(jnp.sum(log_std < lo))
-    return dict(params, log_std=jnp.maximum(log_std, lo)), raised
+    return dict(params, log_std=jnp.maximum(log_std, lo)), jnp.sum(log_std < lo)
 
 
 # ----------------------------------------------------------------------------------
