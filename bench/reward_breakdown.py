@@ -178,10 +178,9 @@ def main(argv=None) -> int:
     out = breakdown(args.checkpoint, args.envs, args.steps, args.seed, args.level,
                     args.sample, args.std_floor)
     kind = "joystick episodes" if args.level is None else f"level-{args.level:g} layouts"
-    if args.sample:
-        kind += (", sampled actions" + (f" (std floor {args.std_floor:g})"
-                                        if args.std_floor else ""))
-    print(f"{args.envs} {kind} x {args.steps} steps ({time.time() - t0:.0f} s): "
+    how = (", sampled actions" + (f" (std floor {args.std_floor:g})" if args.std_floor else "")
+           if args.sample else "")
+    print(f"{args.envs} {kind} x {args.steps} steps{how} ({time.time() - t0:.0f} s): "
           f"steps alive {out['alive_steps']}, falls {out['falls']}, "
           f"collisions {out['collisions']}, goals {out['reached']}")
     print(f"{'term':28s} {'term':>12s} {'scale*term':>11s}")
