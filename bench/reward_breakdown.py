@@ -91,7 +91,10 @@ def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
               std_floor: float = 0.0) -> dict:
     """{"alive_steps": [envs], "falls": [envs], "collisions": [envs], "reached": [envs],
     "terms": {name: (term, scale * term)}, "costs": {name: mean}, "base_acc": {"norm_xy",
-    "positive_part_fixed_dirs"} (m/s^2)} over the alive steps of
+    "positive_part_fixed_dirs"} (m/s^2), "clipped": {"all", "near", "near_share"} (the
+    share of alive steps whose reward the env's clip at 0 zeroes, overall and within
+    ``comfort_range`` of an obstacle, and the share of alive steps that are)} over the
+    alive steps of
     ``envs`` joystick episodes (``level`` None) or training layouts at difficulty ``level``,
     with the deterministic policy, or with ``sample`` the actions drawn as in training
     (:func:`sampling_policy_fn`, ``std_floor`` raising its stds)."""
@@ -112,7 +115,8 @@ def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
     def one(key):
         def record(prev, st, alive):
             m = st.metrics
-            return dict(alive=alive, fall=alive & (m["fall"] > 0),
+            return dict(alive=alive, fall=alive & (m["fall"] > 0), d_obs=m["d_obs"],
+                        reward=st.reward,
                         collision=alive & (m["collision"] > 0),
                         reached=alive & (m["success"] > 0), vel_xy=st.data.qvel[:2],
                         **{k: v for k, v in m.items() if k.startswith(("reward/", "cost/"))})
@@ -148,6 +152,28 @@ def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
     m = max(both.sum(), 1.0)
     base_acc = {"norm_xy": float((np.linalg.norm(acc, axis=-1) * both).sum() / m),
                 "positive_part_fixed_dirs": float((pos * both).sum() / m)}
+    # The per-step reward's clip (env.only_positive): on how many alive steps the clipped
+    # sum of scale * term is negative, so the reward is 0 (termination aside) whatever the
+    # terms in it say, over all alive steps and over those within comfort_range of an
+    # obstacle (where the comfort terms act).
+    from shc.envs import rewards as rewards_lib
+
+    body = sum(scales.get(k[7:], 0.0) * np.asarray(v, np.float64) for k, v in rec.items()
+               if k.startswith("reward/") and k[7:] not in rewards_lib.UNCLIPPED)
+    after = sum(scales.get(k[7:], 0.0) * np.asarray(v, np.float64) for k, v in rec.items()
+                if k.startswith("reward/") and k[7:] in rewards_lib.UNCLIPPED)
+    on = alive > 0
+    settings = env._settings
+    rebuilt = settings.ctrl_dt * ((np.maximum(body, 0.0) if settings.only_positive else body)
+                                  + after)
+    err = float(np.max(np.abs(rebuilt - np.asarray(rec["reward"]))[on], initial=0.0))
+    if err > 1e-4:  # the terms logged are not what the env summed
+        raise RuntimeError(f"the logged terms rebuild the env's reward only to {err:.3g}")
+    near = on & (np.asarray(rec["d_obs"]) < settings.comfort_range)
+    neg = np.asarray(body) < 0
+    clipped = {"all": float(neg[on].mean()) if on.any() else float("nan"),
+               "near": float(neg[near].mean()) if near.any() else float("nan"),
+               "near_share": float(near.sum() / max(on.sum(), 1))}
     return {"alive_steps": alive.sum(1).astype(int).tolist(),
             "falls": np.asarray(rec["fall"]).sum(1).astype(int).tolist(),
             "collisions": np.asarray(rec["collision"]).sum(1).astype(int).tolist(),
@@ -155,7 +181,7 @@ def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
             "terms": {k[7:]: (v, scales.get(k[7:], 0.0) * v) for k, v in mean.items()
                       if k.startswith("reward/")},
             "costs": {k[5:]: v for k, v in mean.items() if k.startswith("cost/")},
-            "base_acc": base_acc}
+            "base_acc": base_acc, "clipped": clipped}
 
 
 def main(argv=None) -> int:
@@ -192,6 +218,10 @@ def main(argv=None) -> int:
     a = out["base_acc"]
     print(f"base acceleration (xy, m/s^2): mean norm {a['norm_xy']:.3f}, mean positive part "
           f"along a fixed direction {a['positive_part_fixed_dirs']:.3f}")
+    c = out["clipped"]
+    print(f"reward clipped to 0 (sum of terms < 0) on {c['all']:.1%} of the alive steps, on "
+          f"{c['near']:.1%} of those within comfort_range of an obstacle "
+          f"({c['near_share']:.1%} of the alive steps)")
     return 0
 
 

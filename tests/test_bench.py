@@ -125,6 +125,10 @@ def test_reward_breakdown_of_the_committed_policy():
     assert out["costs"]["distance"] == 0.0 and out["costs"]["cbf"] == 0.0
     assert 0.0 < terms["tracking_lin_vel"][0] <= 1.0   # exp(-error^2 / sigma): in (0, 1]
     assert math.isclose(terms["tracking_lin_vel"][1], 2.0 * terms["tracking_lin_vel"][0])
+    # the clip's share (breakdown checks that the logged terms rebuild the env's reward):
+    # with no obstacle no step is within comfort_range of one
+    c = out["clipped"]
+    assert 0.0 <= c["all"] <= 1.0 and c["near_share"] == 0.0 and math.isnan(c["near"])
 
 
 def test_reward_breakdown_rejects_a_level_outside_the_curriculum():
