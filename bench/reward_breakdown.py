@@ -94,8 +94,8 @@ def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
     "positive_part_fixed_dirs"} (m/s^2), "clipped": {"all", "near", "near_share"} (the
     share of alive steps whose reward the env's clip at 0 zeroes, overall and within
     ``comfort_range`` of an obstacle, and the share of alive steps that are)} over the
-    alive steps of
-    ``envs`` joystick episodes (``level`` None) or training layouts at difficulty ``level``,
+    alive steps of ``envs`` joystick episodes (``level`` None) or training layouts at
+    difficulty ``level``,
     with the deterministic policy, or with ``sample`` the actions drawn as in training
     (:func:`sampling_policy_fn`, ``std_floor`` raising its stds)."""
     from shc import evaluate
@@ -163,7 +163,7 @@ def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
     after = sum(scales.get(k[7:], 0.0) * np.asarray(v, np.float64) for k, v in rec.items()
                 if k.startswith("reward/") and k[7:] in rewards_lib.UNCLIPPED)
     on = alive > 0
-    settings = env._settings
+    settings = env.reward_settings
     rebuilt = settings.ctrl_dt * ((np.maximum(body, 0.0) if settings.only_positive else body)
                                   + after)
     err = float(np.max(np.abs(rebuilt - np.asarray(rec["reward"]))[on], initial=0.0))

@@ -245,6 +245,12 @@ class NavEnv:
         the comfort / shaping terms switched off, weight 0 dropped)."""
         return dict(self._scales)
 
+    @property
+    def reward_settings(self) -> rewards.RewardSettings:
+        """The static reward settings the terms and costs read (``ctrl_dt``, ``d_safe``,
+        ``comfort_range``, ``only_positive``, ...)."""
+        return self._settings
+
     # ------------------------------------------------------------------ setup helpers
     def _reward_scales(self) -> dict[str, float]:
         scales = dict(self.cfg.reward_scales)
