@@ -339,7 +339,7 @@ def actor_params(params: Mapping[str, Any]) -> dict:
     return {k: v for k, v in params.items() if k in ACTOR_PARAMS}
 
 
-def raise_action_std(params: Mapping[str, Any], floor: float) -> tuple[dict, int]:
+def raise_action_std(params: Mapping[str, Any], floor: float) -> tuple[dict, jax.Array]:
     """``params`` with each action std below ``floor`` raised to it (``log_std`` set to
     ``log(floor)`` where it was lower; the rest unchanged), and how many were raised
     (int32 []; jittable). ``train.init_std_floor``: a warm start's exploration noise back
