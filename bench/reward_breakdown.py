@@ -91,9 +91,11 @@ def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
               std_floor: float = 0.0) -> dict:
     """{"alive_steps": [envs], "falls": [envs], "collisions": [envs], "reached": [envs],
     "terms": {name: (term, scale * term)}, "costs": {name: mean}, "base_acc": {"norm_xy",
-    "positive_part_fixed_dirs"} (m/s^2), "clipped": {"all", "near", "near_share"} (the
-    share of alive steps whose reward the env's clip at 0 zeroes, overall and within
-    ``comfort_range`` of an obstacle, and the share of alive steps that are)} over the
+    "positive_part_fixed_dirs"} (m/s^2), "clipped": {"all", "near", "near_share",
+    "near_without_comfort"} (the share of alive steps whose reward the env's clip at 0
+    zeroes, overall and within ``comfort_range`` of an obstacle, the share of alive steps
+    that are, and the near share the clip would zero with the comfort terms added after
+    it)} over the
     alive steps of ``envs`` joystick episodes (``level`` None) or training layouts at
     difficulty ``level``,
     with the deterministic policy, or with ``sample`` the actions drawn as in training
@@ -171,9 +173,16 @@ def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
         raise RuntimeError(f"the logged terms rebuild the env's reward only to {err:.3g}")
     near = on & (np.asarray(rec["d_obs"]) < settings.comfort_range)
     neg = np.asarray(body) < 0
+    # ... and how many of those near steps the clip would still zero if the comfort terms
+    # were added after it (as termination is): the sum without them negative
+    comfort = sum(scales.get(k[7:], 0.0) * np.asarray(v, np.float64) for k, v in rec.items()
+                  if k.startswith("reward/") and k[7:] in rewards_lib.COMFORT)
+    neg_rest = (np.asarray(body) - comfort) < 0
     clipped = {"all": float(neg[on].mean()) if on.any() else float("nan"),
                "near": float(neg[near].mean()) if near.any() else float("nan"),
-               "near_share": float(near.sum() / max(on.sum(), 1))}
+               "near_share": float(near.sum() / max(on.sum(), 1)),
+               "near_without_comfort": (float(neg_rest[near].mean()) if near.any()
+                                        else float("nan"))}
     return {"alive_steps": alive.sum(1).astype(int).tolist(),
             "falls": np.asarray(rec["fall"]).sum(1).astype(int).tolist(),
             "collisions": np.asarray(rec["collision"]).sum(1).astype(int).tolist(),
@@ -221,7 +230,8 @@ def main(argv=None) -> int:
     c = out["clipped"]
     print(f"reward clipped to 0 (sum of terms < 0) on {c['all']:.1%} of the alive steps, on "
           f"{c['near']:.1%} of those within comfort_range of an obstacle "
-          f"({c['near_share']:.1%} of the alive steps)")
+          f"({c['near_share']:.1%} of the alive steps); {c['near_without_comfort']:.1%} of "
+          "those near steps with the comfort terms added after the clip")
     return 0
 
 

@@ -129,6 +129,7 @@ def test_reward_breakdown_of_the_committed_policy():
     # with no obstacle no step is within comfort_range of one
     c = out["clipped"]
     assert 0.0 <= c["all"] <= 1.0 and c["near_share"] == 0.0 and math.isnan(c["near"])
+    assert math.isnan(c["near_without_comfort"])
 
 
 def test_reward_breakdown_rejects_a_level_outside_the_curriculum():
