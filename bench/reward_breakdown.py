@@ -59,29 +59,26 @@ def policy_and_env(checkpoint: str):
             networks.init_carry(()), layout_cfg, networks, obs_clip)
 
 
-def sampling_policy_fn(networks, obs_clip: float, std_floor: float = 0.0):
-    """The policy as training runs it: ``policy(params, carry, obs) -> (action, carry)``
-    with the action drawn from the actor's Gaussian (``mean + std * noise``) and the
-    random key in ``carry["key"]``; with ``std_floor`` > 0 each std below it is raised to
-    it first (``train.init_std_floor``). Same params and carry as ``make_policy_fn``'s,
-    plus that key."""
+def sampling_policy_fn(networks, obs_clip: float):
+    """The policy as training runs it: ``policy(params, carry, obs) -> (action, carry)``,
+    ``make_policy_fn``'s mean plus the actor's std times Gaussian noise, the random key in
+    ``carry["key"]`` (``make_policy_fn``'s params and carry, plus that key). Floor the
+    stds in ``params`` beforehand (``networks.raise_action_std``) to see
+    ``train.init_std_floor``'s noise."""
     import jax.numpy as jnp
 
-    from shc.agents import normalizer as norm_lib
-    from shc.agents.networks import raise_action_std
+    from shc.agents.learner import make_policy_fn
+    from shc.agents.networks import LOG_STD_MAX, LOG_STD_MIN
+
+    mean_fn = make_policy_fn(networks, obs_clip)
 
     def policy(params, carry, obs):
-        p = params["params"]
-        if std_floor > 0:
-            p = raise_action_std(p, std_floor)[0]
-        obs_n = norm_lib.normalize(params["normalizer"], obs, obs_clip)
-        batch = jnp.shape(obs["proprio"])[:-2]
         net_carry = {k: v for k, v in carry.items() if k != "key"}
-        out, net_carry = networks.apply_step(p, obs_n, net_carry, jnp.zeros(batch, jnp.float32),
-                                             critics=False)
+        mean, net_carry = mean_fn(params, net_carry, obs)
+        log_std = jnp.clip(params["params"]["log_std"], LOG_STD_MIN, LOG_STD_MAX)
         key, k = jax.random.split(carry["key"])
-        noise = jax.random.normal(k, out["mean"].shape, out["mean"].dtype)
-        return out["mean"] + jnp.exp(out["log_std"]) * noise, dict(net_carry, key=key)
+        noise = jax.random.normal(k, mean.shape, mean.dtype)
+        return mean + jnp.exp(log_std) * noise, dict(net_carry, key=key)
 
     return policy
 
@@ -95,11 +92,10 @@ def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
     "near_without_comfort"} (the share of alive steps whose reward the env's clip at 0
     zeroes, overall and within ``comfort_range`` of an obstacle, the share of alive steps
     that are, and the near share the clip would zero with the comfort terms added after
-    it)} over the
-    alive steps of ``envs`` joystick episodes (``level`` None) or training layouts at
-    difficulty ``level``,
-    with the deterministic policy, or with ``sample`` the actions drawn as in training
-    (:func:`sampling_policy_fn`, ``std_floor`` raising its stds)."""
+    it)} over the alive steps of ``envs`` joystick episodes (``level`` None) or training
+    layouts at difficulty ``level``, with the deterministic policy, or with ``sample`` the
+    actions drawn as in training (:func:`sampling_policy_fn`; ``std_floor`` raises the
+    policy's stds first)."""
     from shc import evaluate
     from shc.envs import scenarios
 
@@ -112,7 +108,11 @@ def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
     env, params, policy_fn, pp, carry0, layout_cfg, networks, obs_clip = policy_and_env(
         checkpoint)
     if sample:
-        policy_fn = sampling_policy_fn(networks, obs_clip, std_floor)
+        policy_fn = sampling_policy_fn(networks, obs_clip)
+    if std_floor:  # once, on the parameters the rollout reads
+        from shc.agents.networks import raise_action_std
+
+        pp = dict(pp, params=raise_action_std(pp["params"], std_floor)[0])
 
     def one(key):
         def record(prev, st, alive):
@@ -160,10 +160,12 @@ def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
     # obstacle (where the comfort terms act).
     from shc.envs import rewards as rewards_lib
 
-    body = sum(scales.get(k[7:], 0.0) * np.asarray(v, np.float64) for k, v in rec.items()
-               if k.startswith("reward/") and k[7:] not in rewards_lib.UNCLIPPED)
-    after = sum(scales.get(k[7:], 0.0) * np.asarray(v, np.float64) for k, v in rec.items()
-                if k.startswith("reward/") and k[7:] in rewards_lib.UNCLIPPED)
+    def scaled_sum(keep):  # [envs, T] sum of scale * term over the terms keep(name) keeps
+        return sum(scales.get(k[7:], 0.0) * np.asarray(v, np.float64) for k, v in rec.items()
+                   if k.startswith("reward/") and keep(k[7:]))
+
+    body = scaled_sum(lambda n: n not in rewards_lib.UNCLIPPED)
+    after = scaled_sum(lambda n: n in rewards_lib.UNCLIPPED)
     on = alive > 0
     settings = env.reward_settings
     rebuilt = settings.ctrl_dt * ((np.maximum(body, 0.0) if settings.only_positive else body)
@@ -175,8 +177,7 @@ def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
     neg = np.asarray(body) < 0
     # ... and how many of those near steps the clip would still zero if the comfort terms
     # were added after it (as termination is): the sum without them negative
-    comfort = sum(scales.get(k[7:], 0.0) * np.asarray(v, np.float64) for k, v in rec.items()
-                  if k.startswith("reward/") and k[7:] in rewards_lib.COMFORT)
+    comfort = scaled_sum(lambda n: n in rewards_lib.COMFORT)
     neg_rest = (np.asarray(body) - comfort) < 0
     clipped = {"all": float(neg[on].mean()) if on.any() else float("nan"),
                "near": float(neg[near].mean()) if near.any() else float("nan"),

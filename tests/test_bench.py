@@ -152,6 +152,7 @@ def test_sampling_policy_draws_around_the_mean_with_the_floored_std():
     from bench import reward_breakdown
     from configs import g1 as g1_configs
     from shc.agents import learner as learner_lib
+    from shc.agents import networks as nets_lib
     from shc.envs.toy import ToyEnv
 
     cfg = g1_configs.get_config("toy")
@@ -167,11 +168,13 @@ def test_sampling_policy_draws_around_the_mean_with_the_floored_std():
     obs = jax.tree.map(lambda x: jnp.repeat(x, n, axis=0), obs)
     carry = learner.networks.init_carry((n,))
     mean, _ = learner_lib.make_policy_fn(learner.networks)(params, carry, obs)
+    policy = reward_breakdown.sampling_policy_fn(learner.networks, 5.0)
     for floor, want in ((0.0, [0.2, 0.9]), (0.5, [0.5, 0.9])):
-        policy = reward_breakdown.sampling_policy_fn(learner.networks, 5.0, floor)
+        p = params if not floor else dict(
+            params, params=nets_lib.raise_action_std(params["params"], floor)[0])
         keys = jax.random.split(jax.random.PRNGKey(2), n)
         action, c2 = jax.jit(jax.vmap(policy, in_axes=(None, 0, 0)))(
-            params, dict(carry, key=keys), obs)
+            p, dict(carry, key=keys), obs)
         noise = np.asarray(action - mean)
         np.testing.assert_allclose(noise.std(0), want, rtol=0.05)
         assert np.all(np.abs(noise.mean(0)) < 0.05)
