@@ -59,6 +59,11 @@ def test_unknown_config_values_fail_clearly():
     cfg.slots = ("box", "pyramid")
     with pytest.raises(ValueError, match="pyramid"):
         nav.NavEnv(cfg)
+    for bad in (0.0, 1.5):
+        cfg = nav.default_config()
+        cfg.base_acc_ema = bad
+        with pytest.raises(ValueError, match="base_acc_ema"):
+            nav.NavEnv(cfg)
 
 
 # -------------------------------------------------------------------------- geometry
@@ -391,6 +396,64 @@ def test_walking_into_an_obstacle_terminates(g1_env, g1_fns):
     assert float(t.truncated[0]) == 0.0
     assert float(t.metrics["collision"][1]) == 0.0
     assert float(t.metrics["cost/distance"][0]) == 1.0
+
+
+def _approach_acceleration_rollout(env, reset, step, steps=6):
+    """A round pillar 1.0 m ahead of each robot (inside comfort_range), small random
+    actions: the world velocities [steps + 1, envs, 3] (reset first), the logged
+    approach_acceleration terms [steps, envs], base xy [steps, envs, 2], pillar xy."""
+    p = nominal_params(env)
+    s = reset(p, jax.random.split(jax.random.PRNGKey(8), 2))
+    o = s.info.obstacles
+    centre = s.data.qpos[:, :2] + jnp.array([1.2, 0.0])  # radius 0.2: 1.0 m to the surface
+    pos = o.pos.at[:, 12].set(jnp.concatenate([centre, jnp.full((2, 1), 0.8)], -1))
+    active = jnp.zeros_like(o.active).at[:, 12].set(True)
+    s = s.replace(info=s.info.replace(obstacles=o.replace(pos=pos, active=active,
+                                                          vel=jnp.zeros_like(o.vel))))
+    acts = 0.3 * jax.random.normal(jax.random.PRNGKey(9), (steps, 2, 29))
+    vel, term, xy = [np.asarray(s.data.qvel[:, :3])], [], []
+    for t in range(steps):
+        s = step(p, s, acts[t])
+        assert not np.any(np.asarray(s.done))
+        vel.append(np.asarray(s.data.qvel[:, :3]))
+        term.append(np.asarray(s.metrics["reward/approach_acceleration"]))
+        xy.append(np.asarray(s.data.qpos[:, :2]))
+    return (np.array(vel, np.float64), np.array(term, np.float64), np.array(xy, np.float64),
+            np.asarray(centre, np.float64))
+
+
+def _expected_approach_acceleration(vel, xy, centre, ema, dt):
+    """max(0, -a_k . eta) with a_k the per-step difference of the EMA of the velocity
+    (ema = 1: the raw velocity) and eta the unit vector from the pillar's axis to the
+    robot's (the closest points lie level: the robot axis is within the pillar's height)."""
+    smooth = [vel[0]]
+    for v in vel[1:]:
+        smooth.append(ema * v + (1.0 - ema) * smooth[-1])
+    smooth = np.array(smooth)
+    acc = (smooth[1:] - smooth[:-1]) / dt                   # [steps, envs, 3]
+    eta = xy - centre
+    eta /= np.linalg.norm(eta, axis=-1, keepdims=True)
+    return np.maximum(0.0, -np.sum(acc[..., :2] * eta, -1))
+
+
+def test_approach_acceleration_is_the_raw_or_smoothed_velocity_difference(g1_env, g1_fns):
+    """env.base_acc_ema: 1 (default) the one-step finite difference of the base's world
+    velocity; 0.25 the difference of its moving average, by hand from the velocities."""
+    dt = g1_env.cfg.ctrl_dt
+    vel, term, xy, centre = _approach_acceleration_rollout(g1_env, *g1_fns)
+    raw = _expected_approach_acceleration(vel, xy, centre, 1.0, dt)
+    np.testing.assert_allclose(term, raw, rtol=1e-3, atol=1e-3)
+    assert raw.max() > 0.5  # the robots did accelerate towards the pillar
+    cfg = nav.default_config()
+    cfg.base_acc_ema = 0.25
+    env = nav.NavEnv(cfg)
+    fns = (jax.jit(jax.vmap(env.reset, in_axes=(None, 0))),
+           jax.jit(jax.vmap(env.step, in_axes=(None, 0, 0))))
+    vel_s, term_s, xy_s, centre_s = _approach_acceleration_rollout(env, *fns)
+    np.testing.assert_allclose(vel_s, vel, atol=1e-5)  # the same physics: only a_k differs
+    smooth = _expected_approach_acceleration(vel_s, xy_s, centre_s, 0.25, dt)
+    np.testing.assert_allclose(term_s, smooth, rtol=1e-3, atol=1e-3)
+    assert np.abs(smooth - raw).max() > 0.25  # ... and it does differ
 
 
 def test_brax_adapter_runs_with_brax_wrappers(g1_env):

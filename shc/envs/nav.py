@@ -77,6 +77,11 @@ def default_config() -> ml_collections.ConfigDict:
     c.min_base_height = 0.45
     c.min_up = 0.5  # cos of the largest tilt before a fall is declared
     c.goal_radius = 0.5
+    # a_k of approach_acceleration: the per-step difference of an exponential moving
+    # average of the base's world velocity, v_s <- a * v + (1 - a) * v_s, over ctrl_dt.
+    # 1.0 (default): the raw one-step finite difference of the velocity (the paper's a_k);
+    # below 1 it filters the gait's step-to-step oscillation (an addition, opt-in).
+    c.base_acc_ema = 1.0
     c.lidar = ml_collections.ConfigDict(dict(enabled=False))
     c.layout = scenarios.default_training_config()
     c.curriculum = curriculum_lib.default_config()
@@ -141,7 +146,7 @@ class EnvInfo:
     last_act: jax.Array
     last_last_act: jax.Array
     prev_qvel: jax.Array  # [nu]
-    prev_base_vel: jax.Array  # [3] world
+    prev_base_vel: jax.Array  # [3] world, smoothed by env.base_acc_ema (1: the raw one)
     history: jax.Array  # [H, P]
     feet_air_time: jax.Array  # [2]
     last_contact: jax.Array  # [2] bool
@@ -180,6 +185,8 @@ class NavEnv:
         n_sub = round(cfg.ctrl_dt / cfg.sim_dt)
         if abs(n_sub * cfg.sim_dt - cfg.ctrl_dt) > 1e-9:
             raise ValueError(f"ctrl_dt {cfg.ctrl_dt} is not a multiple of sim_dt {cfg.sim_dt}")
+        if not 0.0 < float(cfg.base_acc_ema) <= 1.0:
+            raise ValueError(f"env.base_acc_ema must lie in (0, 1], got {cfg.base_acc_ema}")
         self.n_substeps = n_sub
         self.mj_model, self.info = robot.compile_scene(
             strip_meshes=cfg.strip_meshes, contacts=cfg.contacts, slot_kinds=slot_kinds,
@@ -524,7 +531,11 @@ class NavEnv:
         height = qpos[2]
         jq, jv = qpos[7:], qvel[6:]
         jacc = jnp.where(first, 0.0, (jv - info.prev_qvel) / self.cfg.ctrl_dt)
-        base_acc = jnp.where(first, 0.0, (v_world - info.prev_base_vel) / self.cfg.ctrl_dt)
+        # info.prev_base_vel holds the smoothed velocity (base_acc_ema; at 1 the raw one)
+        ema = float(self.cfg.base_acc_ema)
+        v_smooth = v_world if ema == 1.0 else jnp.where(
+            first, v_world, ema * v_world + (1.0 - ema) * info.prev_base_vel)
+        base_acc = jnp.where(first, 0.0, (v_smooth - info.prev_base_vel) / self.cfg.ctrl_dt)
         cmd = info.command
         obs_cmd = cmd if next_command is None else next_command
 
@@ -585,7 +596,7 @@ class NavEnv:
             jnp.clip(g_d, -10.0, 10.0)[None]])
         obs = {"proprio": history.astype(jnp.float32),
                "privileged": privileged.astype(jnp.float32)}
-        new_info = info.replace(history=history, prev_qvel=jv, prev_base_vel=v_world,
+        new_info = info.replace(history=history, prev_qvel=jv, prev_base_vel=v_smooth,
                                 feet_air_time=jnp.where(contact, 0.0, air),
                                 last_contact=contact)
         if self._lidar is not None:
