@@ -4,6 +4,7 @@ training curriculum's obstacle layouts at a given level.
     python -m bench.reward_breakdown --checkpoint training/locomotion/policy [--envs 4] [--steps 200]
     python -m bench.reward_breakdown --checkpoint training/locomotion/policy --level 0.5
     python -m bench.reward_breakdown --checkpoint training/p3o_cbf/policy --sample --std-floor 0.3
+    python -m bench.reward_breakdown --checkpoint training/p3o_cbf/policy --level 1 --env base_acc_ema=0.25
 
 Runs ``--envs`` joystick episodes (``scenarios.joystick_layout``, the env samples the
 commands) of ``--steps`` control steps with the deterministic policy, or with ``--level L``
@@ -18,7 +19,9 @@ with ``--level``, what the costs and comfort terms of an obstacle stage start at
 given policy. The env's default (training) params: randomized dynamics, pushes and
 sensor noise. ``--sample`` draws the actions from the policy's Gaussian as training does
 (``--std-floor S`` raising its stds to at least S first, as ``train.init_std_floor`` does),
-to see what a training run's exploration noise costs, e.g. in falls. A CPU diagnostic:
+to see what a training run's exploration noise costs, e.g. in falls. ``--env KEY=VALUE``
+(repeatable) overrides a key of the checkpoint's env config, e.g. to see what the same
+policy would be paid under another reward setting. A CPU diagnostic:
 4 envs x 200 steps compile and run in ~40 s on 2 cores.
 """
 
@@ -38,9 +41,43 @@ def check_level(level: float) -> None:
         raise ValueError(f"--level must be a curriculum difficulty in [0, 1], got {level}")
 
 
-def policy_and_env(checkpoint: str):
+def parse_env_overrides(items) -> dict:
+    """``["a.b=1", ...]`` (``--env``) -> ``{"a.b": 1, ...}``, each value a Python literal
+    (else the string)."""
+    import ast
+
+    out = {}
+    for item in items or ():
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--env wants KEY=VALUE, got {item!r}")
+        try:
+            out[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key] = value
+    return out
+
+
+def override_env_config(env_cfg: ml_collections.ConfigDict, overrides: dict):
+    """``env_cfg`` with its dotted keys set to ``overrides``' values; a key the config does
+    not have is an error naming it."""
+    for key, value in overrides.items():
+        node = env_cfg
+        *path, leaf = key.split(".")
+        for p in path:
+            if p not in node or not isinstance(node[p], ml_collections.ConfigDict):
+                raise KeyError(f"--env {key}: the env config has no section {p!r}")
+            node = node[p]
+        if leaf not in node:
+            raise KeyError(f"--env {key}: the env config has no key {leaf!r}")
+        node[leaf] = value
+    return env_cfg
+
+
+def policy_and_env(checkpoint: str, env_overrides: dict | None = None):
     """``(env, params, policy_fn, policy_params, init_carry, layout_cfg, networks,
-    obs_clip)`` for a CPU probe of ``checkpoint``: the env its own saved config builds with
+    obs_clip)`` for a CPU probe of ``checkpoint``: the env its own saved config builds
+    (``env_overrides``, dotted keys, changed) with
     the default (training) params, its deterministic policy (as ``load_policy`` builds it),
     its training layout config with the joystick episodes left out (goal-directed layouts
     only), and the policy's :class:`~shc.agents.networks.Networks` and observation clip
@@ -50,7 +87,7 @@ def policy_and_env(checkpoint: str):
     from shc.agents.learner import make_policy_fn
     from shc.envs import nav
 
-    env_cfg = evaluate.load_env_config(checkpoint)
+    env_cfg = override_env_config(evaluate.load_env_config(checkpoint), env_overrides or {})
     env = nav.NavEnv(env_cfg)
     networks, pp, obs_clip = load_networks(checkpoint)
     layout_cfg = ml_collections.ConfigDict(env_cfg.layout.to_dict())
@@ -85,7 +122,7 @@ def sampling_policy_fn(networks, obs_clip: float):
 
 def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
               level: float | None = None, sample: bool = False,
-              std_floor: float = 0.0) -> dict:
+              std_floor: float = 0.0, env_overrides: dict | None = None) -> dict:
     """{"alive_steps": [envs], "falls": [envs], "collisions": [envs], "reached": [envs],
     "terms": {name: (term, scale * term)}, "costs": {name: mean}, "base_acc": {"norm_xy",
     "positive_part_fixed_dirs"} (m/s^2), "clipped": {"all", "near", "near_share",
@@ -95,7 +132,7 @@ def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
     it)} over the alive steps of ``envs`` joystick episodes (``level`` None) or training
     layouts at difficulty ``level``, with the deterministic policy, or with ``sample`` the
     actions drawn as in training (:func:`sampling_policy_fn`; ``std_floor`` raises the
-    policy's stds first)."""
+    policy's stds first), in the checkpoint's env with ``env_overrides`` (dotted keys)."""
     from shc import evaluate
     from shc.envs import scenarios
 
@@ -106,7 +143,7 @@ def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
     if std_floor < 0:
         raise ValueError(f"the action std floor must be >= 0, got {std_floor}")
     env, params, policy_fn, pp, carry0, layout_cfg, networks, obs_clip = policy_and_env(
-        checkpoint)
+        checkpoint, env_overrides)
     if sample:
         policy_fn = sampling_policy_fn(networks, obs_clip)
     if std_floor:  # once, on the parameters the rollout reads
@@ -209,13 +246,17 @@ def main(argv=None) -> int:
     ap.add_argument("--std-floor", type=float, default=0.0,
                     help="with --sample: raise each action std below this to it "
                          "(train.init_std_floor)")
+    ap.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a key of the checkpoint's env config (dotted, repeatable), "
+                         "e.g. base_acc_ema=0.25")
     args = ap.parse_args(argv)
+    overrides = parse_env_overrides(args.env)
     t0 = time.time()
     out = breakdown(args.checkpoint, args.envs, args.steps, args.seed, args.level,
-                    args.sample, args.std_floor)
+                    args.sample, args.std_floor, overrides)
     kind = "joystick episodes" if args.level is None else f"level-{args.level:g} layouts"
     how = (", sampled actions" + (f" (std floor {args.std_floor:g})" if args.std_floor else "")
-           if args.sample else "")
+           if args.sample else "") + "".join(f", env {k}={v!r}" for k, v in overrides.items())
     print(f"{args.envs} {kind} x {args.steps} steps{how} ({time.time() - t0:.0f} s): "
           f"steps alive {out['alive_steps']}, falls {out['falls']}, "
           f"collisions {out['collisions']}, goals {out['reached']}")

@@ -141,6 +141,26 @@ def test_reward_breakdown_rejects_a_level_outside_the_curriculum():
         reward_breakdown.breakdown("unused", std_floor=0.3)
 
 
+def test_reward_breakdown_env_overrides():
+    # --env KEY=VALUE: literals parsed, dotted keys set on the checkpoint's env config,
+    # a key the config lacks named in the error (never silently added)
+    from bench import reward_breakdown
+    from shc.envs import nav
+
+    ov = reward_breakdown.parse_env_overrides(["base_acc_ema=0.25", "reward.d_safe=1",
+                                               "contacts=feet"])
+    assert ov == {"base_acc_ema": 0.25, "reward.d_safe": 1, "contacts": "feet"}
+    cfg = reward_breakdown.override_env_config(nav.default_config(), ov)
+    assert cfg.base_acc_ema == 0.25 and cfg.reward.d_safe == 1.0 and cfg.contacts == "feet"
+    assert cfg.reward.comfort_range == nav.default_config().reward.comfort_range
+    with pytest.raises(KeyError, match="base_acc_emma"):
+        reward_breakdown.override_env_config(nav.default_config(), {"base_acc_emma": 0.5})
+    with pytest.raises(KeyError, match="rewrd"):
+        reward_breakdown.override_env_config(nav.default_config(), {"rewrd.d_safe": 1.0})
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        reward_breakdown.parse_env_overrides(["base_acc_ema"])
+
+
 def test_sampling_policy_draws_around_the_mean_with_the_floored_std():
     # bench.reward_breakdown --sample: the actions are the deterministic policy's mean plus
     # Gaussian noise of the actor's std, floored where --std-floor says; over 4,096 copies
