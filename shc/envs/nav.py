@@ -79,8 +79,8 @@ def default_config() -> ml_collections.ConfigDict:
     c.goal_radius = 0.5
     # a_k of approach_acceleration: the per-step difference of an exponential moving
     # average of the base's world velocity, v_s <- a * v + (1 - a) * v_s, over ctrl_dt.
-    # 1.0 (default): the raw one-step finite difference of the velocity (the paper's a_k);
-    # below 1 it filters the gait's step-to-step oscillation (an addition, opt-in).
+    # 1.0 (default): the raw one-step finite difference (the paper does not say how a_k is
+    # measured); below 1 it filters the gait's step-to-step oscillation (an addition).
     c.base_acc_ema = 1.0
     c.lidar = ml_collections.ConfigDict(dict(enabled=False))
     c.layout = scenarios.default_training_config()
