@@ -217,6 +217,37 @@ class _StopFlag:
         return False
 
 
+def env_config_changes(source: str, env_cfg) -> list[str]:
+    """``"key: saved -> now"`` for each env config leaf (dotted key) that differs between
+    the config saved with ``source`` (a run folder's ``config.json`` or an export's
+    ``policy.json``, as :func:`shc.evaluate.find_config_json` finds it) and ``env_cfg``;
+    ``[]`` if ``source`` has no saved config. A key only one side has shows ``(absent)``
+    on the other (a config written before the key existed)."""
+    from shc.evaluate import find_config_json
+
+    saved = find_config_json(source)
+    if not saved or not isinstance(saved.get("env"), dict):
+        return []
+
+    def flat(d, prefix=""):
+        out = {}
+        for k, v in d.items():
+            if isinstance(v, dict):
+                out.update(flat(v, f"{prefix}{k}."))
+            else:
+                out[prefix + k] = v
+        return out
+
+    def norm(d):  # as JSON holds it: tuples are lists
+        return json.loads(json.dumps(d, default=str))
+
+    old, new = flat(norm(saved["env"])), flat(norm(env_cfg.to_dict()))
+    absent = "(absent)"
+    return [f"{k}: {old.get(k, absent)!r} -> {new.get(k, absent)!r}"
+            for k in sorted(set(old) | set(new))
+            if k not in old or k not in new or old[k] != new[k]]
+
+
 def threading_is_main() -> bool:
     import threading
 
@@ -315,6 +346,10 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
                     "Lagrange multipliers, curriculum statistics; Adam's moments and the "
                     "envs fresh)")
                 state = _resumed_learning_rate(state, cfg, log)  # as on an exact resume
+                changes = env_config_changes(str(t.init_from), cfg.env)
+                if changes:  # the continued run's reward, costs or layouts may change
+                    log(f"warning: the env config differs from the run being continued in "
+                        f"{len(changes)} key(s): " + "; ".join(changes))
             if std_floor > 0:
                 before = float(np.mean(np.exp(state.params["log_std"])))
                 params, raised = nets_lib.raise_action_std(state.params, std_floor)

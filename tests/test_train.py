@@ -191,11 +191,16 @@ def test_continue_a_run_from_its_export(tmp_path):
     assert lr(b) == lr(a)
     _leaves_equal(b.params, a.params)
     assert any(x.startswith("continuing that run at train step 2") for x in lines), lines
+    assert not any(x.startswith("warning: the env config differs") for x in lines), lines
     assert not os.path.exists(tmp_path / "two" / "chunks.jsonl")  # no step trained
     # one more step trains from there; the chunk line says it continued
     with cfg2.unlocked():
         cfg2.train.num_train_steps = 3
-    c = train_lib.train(copy.deepcopy(cfg2), str(tmp_path / "three"), log=lambda m: None)
+        cfg2.env.action_cost = 0.02  # the continued run's reward changes: said, not refused
+    lines = []
+    c = train_lib.train(copy.deepcopy(cfg2), str(tmp_path / "three"), log=lines.append)
+    assert ("warning: the env config differs from the run being continued in 1 key(s): "
+            "action_cost: 0.01 -> 0.02") in lines, lines
     assert int(c.train_steps) == 3
     with open(tmp_path / "three" / "chunks.jsonl") as f:
         rec = json.loads(f.readline())
@@ -839,3 +844,21 @@ def test_lidar_pathway_learns_where_the_hazard_is():
             hazard.append(float(m["rollout/cost/hazard"]))
         costs[lidar] = float(np.mean(hazard[-20:]))
     assert costs[True] < 0.5 * costs[False], costs
+
+
+def test_env_config_changes_lists_dotted_keys(tmp_path):
+    # init_continue's check: nested keys dotted, tuples equal to the JSON lists they were
+    # saved as, a key the saved config lacks shown as (absent)
+    import ml_collections
+
+    from shc import train as train_lib
+
+    (tmp_path / "config.json").write_text(json.dumps(
+        {"env": {"a": 1, "reward": {"x": [1, 2], "d_safe": 0.8}}}))
+    now = ml_collections.ConfigDict(
+        {"a": 1, "reward": {"x": (1, 2), "d_safe": 0.9}, "base_acc_ema": 0.25})
+    assert train_lib.env_config_changes(str(tmp_path), now) == [
+        "base_acc_ema: '(absent)' -> 0.25", "reward.d_safe: 0.8 -> 0.9"]
+    empty = tmp_path / "empty" / "a" / "b"  # nothing saved in it or two parents up
+    empty.mkdir(parents=True)
+    assert train_lib.env_config_changes(str(empty), now) == []
