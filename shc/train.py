@@ -292,6 +292,9 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
     if not main_proc:
         log = lambda s: None  # noqa: E731 - process 0 reports for everyone
     workdir = os.path.abspath(workdir)
+    # what a resumed run's env config changes against its previous launch (said below)
+    resume_changes = (env_config_changes(workdir, cfg.env) if main_proc and os.path.isfile(
+        os.path.join(workdir, "config.json")) else [])
     if main_proc:
         os.makedirs(workdir, exist_ok=True)
         ckpt_lib._atomic_write(os.path.join(workdir, "config.json"),
@@ -328,6 +331,9 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
         else:
             log(f"resumed from step {int(state.train_steps)}")
         state = _resumed_learning_rate(state, cfg, log)
+        if resume_changes:
+            log(f"warning: the env config differs from this run's last launch in "
+                f"{len(resume_changes)} key(s): " + "; ".join(resume_changes))
     else:
         state = learner.init(key)
         log(f"initialized {cfg.get('variant', '')} run: {B} envs x {T} steps, "

@@ -341,12 +341,16 @@ def test_resume_takes_a_constant_learning_rate_from_the_config(tmp_path):
     s = train_lib.train(copy.deepcopy(cfg), str(tmp_path / "run"), log=lines.append)
     assert int(s.train_steps) == 2 and lr(s) == np.float32(1e-3)
     assert "learning rate from the config: 0.001 (the checkpoint's: 0.003)" in lines, lines
+    assert not any(x.startswith("warning: the env config differs") for x in lines), lines
     with cfg.unlocked():
         cfg.train.num_train_steps = 3
         cfg.agent.lr_schedule = "adaptive"
+        cfg.env.goal_bonus = 3.0  # and an env key changed on resume is said
     lines = []
     s = train_lib.train(copy.deepcopy(cfg), str(tmp_path / "run"), log=lines.append)
     assert any(x.startswith("learning rate continues at") for x in lines), lines
+    assert ("warning: the env config differs from this run's last launch in 1 key(s): "
+            "goal_bonus: 2.0 -> 3.0") in lines, lines
 
 
 def test_ship_policy_drops_the_critics_of_an_export(setup, tmp_path, capsys):
