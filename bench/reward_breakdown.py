@@ -61,17 +61,9 @@ def parse_env_overrides(items) -> dict:
 def override_env_config(env_cfg: ml_collections.ConfigDict, overrides: dict):
     """``env_cfg`` with its dotted keys set to ``overrides``' values; a key the config does
     not have is an error naming it."""
-    for key, value in overrides.items():
-        node = env_cfg
-        *path, leaf = key.split(".")
-        for p in path:
-            if p not in node or not isinstance(node[p], ml_collections.ConfigDict):
-                raise KeyError(f"--env {key}: the env config has no section {p!r}")
-            node = node[p]
-        if leaf not in node:
-            raise KeyError(f"--env {key}: the env config has no key {leaf!r}")
-        node[leaf] = value
-    return env_cfg
+    from configs import set_dotted
+
+    return set_dotted(env_cfg, overrides, label="--env")
 
 
 def policy_and_env(checkpoint: str, env_overrides: dict | None = None):

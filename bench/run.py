@@ -206,18 +206,9 @@ def parse_overrides(spec: str) -> list[tuple[str, dict]]:
 
 
 def _apply_overrides(cfg, overrides: dict):
-    with cfg.unlocked():
-        for key, value in overrides.items():
-            node = cfg
-            *path, leaf = key.split(".")
-            for p in path:
-                if p not in node:
-                    raise KeyError(f"override {key!r}: no config field {p!r}")
-                node = node[p]
-            if leaf not in node:
-                raise KeyError(f"override {key!r}: no config field {leaf!r}")
-            node[leaf] = value
-    return cfg
+    from configs import set_dotted
+
+    return set_dotted(cfg, overrides)
 
 
 def bench_train(n, rays, repeats, variant="p3o_cbf", name="", overrides=None):

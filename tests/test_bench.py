@@ -155,7 +155,7 @@ def test_reward_breakdown_env_overrides():
     assert cfg.reward.comfort_range == nav.default_config().reward.comfort_range
     with pytest.raises(KeyError, match="base_acc_emma"):
         reward_breakdown.override_env_config(nav.default_config(), {"base_acc_emma": 0.5})
-    with pytest.raises(KeyError, match="rewrd"):
+    with pytest.raises(KeyError, match="no config section 'rewrd'"):
         reward_breakdown.override_env_config(nav.default_config(), {"rewrd.d_safe": 1.0})
     with pytest.raises(ValueError, match="KEY=VALUE"):
         reward_breakdown.parse_env_overrides(["base_acc_ema"])
