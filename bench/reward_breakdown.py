@@ -118,13 +118,15 @@ def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
     """{"alive_steps": [envs], "falls": [envs], "collisions": [envs], "reached": [envs],
     "terms": {name: (term, scale * term)}, "costs": {name: mean}, "base_acc": {"norm_xy",
     "positive_part_fixed_dirs"} (m/s^2), "clipped": {"all", "near", "near_share",
-    "near_without_comfort"} (the share of alive steps whose reward the env's clip at 0
-    zeroes, overall and within ``comfort_range`` of an obstacle, the share of alive steps
-    that are, and the near share the clip would zero with the comfort terms added after
-    it)} over the alive steps of ``envs`` joystick episodes (``level`` None) or training
-    layouts at difficulty ``level``, with the deterministic policy, or with ``sample`` the
-    actions drawn as in training (:func:`sampling_policy_fn`; ``std_floor`` raises the
-    policy's stds first), in the checkpoint's env with ``env_overrides`` (dotted keys)."""
+    "near_without_comfort"}, "reward": float} over the alive steps of ``envs`` joystick
+    episodes (``level`` None) or training layouts at difficulty ``level``, with the
+    deterministic policy, or with ``sample`` the actions drawn as in training
+    (:func:`sampling_policy_fn`; ``std_floor`` raises the policy's stds first), in the
+    checkpoint's env with ``env_overrides`` (dotted keys). "clipped": the share of alive
+    steps whose reward the env's clip at 0 zeroes, overall and within ``comfort_range`` of
+    an obstacle, the share of alive steps that are, and the near share the clip would zero
+    with the comfort terms added after it. "reward": the env's own per-step reward
+    (clipped, times ``ctrl_dt``: what training sees), its mean over the alive steps."""
     from shc import evaluate
     from shc.envs import scenarios
 
@@ -220,7 +222,8 @@ def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
             "terms": {k[7:]: (v, scales.get(k[7:], 0.0) * v) for k, v in mean.items()
                       if k.startswith("reward/")},
             "costs": {k[5:]: v for k, v in mean.items() if k.startswith("cost/")},
-            "base_acc": base_acc, "clipped": clipped}
+            "base_acc": base_acc, "clipped": clipped,
+            "reward": float((np.asarray(rec["reward"], np.float64) * alive).sum() / n)}
 
 
 def main(argv=None) -> int:
@@ -266,6 +269,8 @@ def main(argv=None) -> int:
           f"{c['near']:.1%} of those within comfort_range of an obstacle "
           f"({c['near_share']:.1%} of the alive steps); {c['near_without_comfort']:.1%} of "
           "those near steps with the comfort terms added after the clip")
+    print(f"the env's reward per alive step (clipped, x ctrl_dt, as training sees it): "
+          f"{out['reward']:+.5f}")
     return 0
 
 

@@ -130,6 +130,12 @@ def test_reward_breakdown_of_the_committed_policy():
     c = out["clipped"]
     assert 0.0 <= c["all"] <= 1.0 and c["near_share"] == 0.0 and math.isnan(c["near"])
     assert math.isnan(c["near_without_comfort"])
+    # the env's reward (clipped, x ctrl_dt) is at least ctrl_dt x the unclipped sum of
+    # the mean terms, equal to it when no step was clipped
+    unclipped = 0.02 * sum(sv for _, sv in terms.values())
+    assert out["reward"] >= unclipped - 1e-6
+    if c["all"] == 0.0:
+        assert math.isclose(out["reward"], unclipped, rel_tol=1e-4, abs_tol=1e-6)
 
 
 def test_reward_breakdown_rejects_a_level_outside_the_curriculum():
