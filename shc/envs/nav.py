@@ -533,8 +533,8 @@ class NavEnv:
         jacc = jnp.where(first, 0.0, (jv - info.prev_qvel) / self.cfg.ctrl_dt)
         # info.prev_base_vel holds the smoothed velocity (base_acc_ema; at 1 the raw one)
         ema = float(self.cfg.base_acc_ema)
-        v_smooth = v_world if ema == 1.0 else jnp.where(
-            first, v_world, ema * v_world + (1.0 - ema) * info.prev_base_vel)
+        v_smooth = (v_world if ema == 1.0 or first  # first: a Python bool (reset)
+                    else ema * v_world + (1.0 - ema) * info.prev_base_vel)
         base_acc = jnp.where(first, 0.0, (v_smooth - info.prev_base_vel) / self.cfg.ctrl_dt)
         cmd = info.command
         obs_cmd = cmd if next_command is None else next_command
