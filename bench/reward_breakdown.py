@@ -44,17 +44,14 @@ def check_level(level: float) -> None:
 def parse_env_overrides(items) -> dict:
     """``["a.b=1", ...]`` (``--env``) -> ``{"a.b": 1, ...}``, each value a Python literal
     (else the string)."""
-    import ast
+    from configs import parse_value
 
     out = {}
     for item in items or ():
         key, sep, value = item.partition("=")
         if not sep or not key:
             raise ValueError(f"--env wants KEY=VALUE, got {item!r}")
-        try:
-            out[key] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            out[key] = value
+        out[key] = parse_value(value)
     return out
 
 

@@ -176,7 +176,8 @@ def parse_overrides(spec: str) -> list[tuple[str, dict]]:
 
     Values are parsed as Python literals where they are one (``1``, ``0.5``,
     ``(32, 64)``, ``'drop'``), else kept as strings. The empty string gives []."""
-    import ast
+    from configs import parse_value
+
     out = []
     for item in filter(None, (x.strip() for x in spec.split(";"))):
         if ":" not in item:
@@ -197,10 +198,7 @@ def parse_overrides(spec: str) -> list[tuple[str, dict]]:
             if "=" not in pair:
                 raise SystemExit(f"--train-variants {name}: {pair!r} is not key=value")
             k, v = pair.split("=", 1)
-            try:
-                kv[k.strip()] = ast.literal_eval(v.strip())
-            except (ValueError, SyntaxError):
-                kv[k.strip()] = v.strip()
+            kv[k.strip()] = parse_value(v.strip())
         out.append((name.strip(), kv))
     return out
 

@@ -1,4 +1,16 @@
-"""Training configs (``configs/g1.py``) and the one helper that sets dotted keys."""
+"""Training configs (``configs/g1.py``) and the helpers that parse command-line values
+and set dotted keys."""
+
+
+def parse_value(text: str):
+    """A command-line value: the Python literal it spells (``0.25``, ``(32, 64)``,
+    ``True``), else the string itself."""
+    import ast
+
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
 
 
 def set_dotted(cfg, overrides: dict, label: str = "override"):

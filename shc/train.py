@@ -248,6 +248,12 @@ def env_config_changes(source: str, env_cfg) -> list[str]:
             if k not in old or k not in new or old[k] != new[k]]
 
 
+def _warn_env_changes(log, changes: list[str], against: str) -> None:
+    if changes:  # the run's reward, costs or layouts may change
+        log(f"warning: the env config differs from {against} in {len(changes)} key(s): "
+            + "; ".join(changes))
+
+
 def threading_is_main() -> bool:
     import threading
 
@@ -331,9 +337,7 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
         else:
             log(f"resumed from step {int(state.train_steps)}")
         state = _resumed_learning_rate(state, cfg, log)
-        if resume_changes:
-            log(f"warning: the env config differs from this run's last launch in "
-                f"{len(resume_changes)} key(s): " + "; ".join(resume_changes))
+        _warn_env_changes(log, resume_changes, "this run's last launch")
     else:
         state = learner.init(key)
         log(f"initialized {cfg.get('variant', '')} run: {B} envs x {T} steps, "
@@ -352,10 +356,8 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
                     "Lagrange multipliers, curriculum statistics; Adam's moments and the "
                     "envs fresh)")
                 state = _resumed_learning_rate(state, cfg, log)  # as on an exact resume
-                changes = env_config_changes(str(t.init_from), cfg.env)
-                if changes:  # the continued run's reward, costs or layouts may change
-                    log(f"warning: the env config differs from the run being continued in "
-                        f"{len(changes)} key(s): " + "; ".join(changes))
+                _warn_env_changes(log, env_config_changes(str(t.init_from), cfg.env),
+                                  "the run being continued")
             if std_floor > 0:
                 before = float(np.mean(np.exp(state.params["log_std"])))
                 params, raised = nets_lib.raise_action_std(state.params, std_floor)
