@@ -154,6 +154,25 @@ def test_export_cli(g1_export, tmp_path, capsys):
     assert out.exists() and os.path.exists(meta_path(str(out)))
 
 
+def test_export_cli_bfloat16_encoder(tmp_path, capsys):
+    """A policy trained with a bfloat16 point encoder (every G1 run since 2026-12-12): the
+    float32 graph is checked against the same parameters in float32 and passes; the
+    bfloat16 network's rounding is reported apart, not as an export error."""
+    from shc import export
+
+    net = dict(G1_NET, encoder_dtype="bfloat16")
+    ckpt = _write_export(tmp_path / "export", _g1_spec(), 29, net, G1_ENV,
+                         ("cbf", "distance", "joint_limit", "self_collision"), out_gain=100.0)
+    out = tmp_path / "bf16.onnx"
+    assert export.main(["--checkpoint", ckpt, "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "(ok, tolerance" in text and "bfloat16 point encoder" in text
+    assert onnx_export.verify(ckpt, str(out)) < 1e-5
+    # the as-trained network rounds its encoder: it differs, visibly but boundedly
+    err_t = onnx_export.verify(ckpt, str(out), as_trained=True)
+    assert 1e-5 < err_t < 0.5, err_t
+
+
 def test_export_bad_checkpoint(tmp_path, capsys):
     from shc import export
 

@@ -431,15 +431,29 @@ def export_onnx(checkpoint_dir: str, out_path: str, step: int | None = None,
 
 
 def verify(checkpoint_dir: str, onnx_path: str, steps: int = 20, seed: int = 0,
-           step: int | None = None) -> float:
-    """Max |ONNX - JAX| over a random episode of ``steps`` inputs (GRU state carried)."""
+           step: int | None = None, as_trained: bool = False) -> float:
+    """Max |ONNX - JAX| over a random episode of ``steps`` inputs (GRU state carried).
+
+    The graph computes in float32, so the reference is the checkpoint's network with its
+    point encoder in float32 (``agent.network.encoder_dtype``; a policy trained with a
+    bfloat16 encoder gets the same parameters in float32). ``as_trained=True`` compares
+    with the network exactly as configured instead: for a bfloat16 encoder that is the
+    rounding the training ran with, not an export error."""
+    import copy
+
     import jax
 
     from shc.agents import checkpoint as ckpt_lib
+    from shc.agents.learner import make_policy_fn
     from shc.deploy.policy import OnnxPolicy
 
-    policy_fn, params, carry = ckpt_lib.load_policy(checkpoint_dir, step)
-    _, networks, _, _ = _read_checkpoint(checkpoint_dir, step)
+    meta, networks, params, obs_clip = _read_checkpoint(checkpoint_dir, step)
+    if not as_trained:
+        meta = copy.deepcopy(meta)
+        net = meta["config"].setdefault("agent", {}).setdefault("network", {})
+        net["encoder_dtype"] = "float32"
+        networks, _, obs_clip = ckpt_lib._networks_from_meta(meta)  # noqa: SLF001
+    policy_fn, carry = make_policy_fn(networks, obs_clip), networks.init_carry(())
     pol = OnnxPolicy(onnx_path)
     fn = jax.jit(policy_fn)
     rng = np.random.default_rng(seed)
@@ -455,6 +469,13 @@ def verify(checkpoint_dir: str, onnx_path: str, steps: int = 20, seed: int = 0,
         if "gru" in carry:
             err = max(err, float(np.max(np.abs(np.asarray(carry["gru"]) - pol.state[0]))))
     return err
+
+
+def encoder_dtype(checkpoint_dir: str, step: int | None = None) -> str:
+    """The dtype the checkpoint's point encoder was trained with (float32 | bfloat16)."""
+    meta, _, _, _ = _read_checkpoint(checkpoint_dir, step)
+    net = meta.get("config", {}).get("agent", {}).get("network", {})
+    return str(net.get("encoder_dtype", "float32"))
 
 
 def random_obs(shapes: Mapping[str, tuple], rng: np.random.Generator, t: int = 0) -> dict:
@@ -495,8 +516,15 @@ def main(argv=None) -> int:
     if not args.no_verify:
         err = verify(args.checkpoint, onnx_path, step=args.step)
         ok = err <= args.tolerance
+        dt = encoder_dtype(args.checkpoint, args.step)
         print(f"verify: max |onnx - jax| over 20 random steps = {err:.3g} "
-              f"({'ok' if ok else 'FAILED'}, tolerance {args.tolerance:g})")
+              f"({'ok' if ok else 'FAILED'}, tolerance {args.tolerance:g}"
+              + (f"; the JAX reference runs the {dt}-trained point encoder in float32, as "
+                 "the graph does)" if dt != "float32" else ")"))
+        if dt != "float32":
+            err_t = verify(args.checkpoint, onnx_path, step=args.step, as_trained=True)
+            print(f"  against the policy as trained ({dt} point encoder): {err_t:.3g} "
+                  f"(its rounding; not checked)")
         if not ok:
             return 1
     return 0
