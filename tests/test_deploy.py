@@ -329,6 +329,77 @@ def test_runner_bad_inputs(g1_untrained, tmp_path, capsys, monkeypatch):
         assert "mediapy" in capsys.readouterr().err
 
 
+def test_runner_flat_gait_check(g1_untrained):
+    """``--scenario flat --command``: the gait check's layout (origin, trial i's heading as
+    in ``bench.command_grid``), the fixed command in every observation, no obstacle, and
+    the gait metrics rebuilt by hand from the recorded velocities."""
+    from shc.deploy import mujoco_runner as mr
+    from shc.envs import scenarios as scen
+
+    cmd = (0.4, -0.2, 0.3)
+    r = mr.MujocoRunner(g1_untrained, mr.FLAT, seed=3, lidar_noise=False, command=cmd, trial=2)
+    key = scen.joystick_keys(3, 5)[2]
+    assert r.layout["start"][2] == pytest.approx(float(scen.joystick_layout(key).start[2]))
+    assert not r.layout["obstacles"]["active"].any() and r.layout["joystick"]
+    res = r.run(seconds=1.5, keep_going=True)
+    assert res["command"] == list(cmd) and res["trial"] == 2 and res["steps"] == 75
+    assert np.all(r.obs["proprio"][:, -3:] == np.float32(cmd))  # every frame's command
+    rec = r.record
+    np.testing.assert_allclose(np.asarray(rec["cmd"]), np.tile(cmd, (75, 1)))
+    g = res["metrics"]["gait"]
+    alive = np.asarray(rec["alive"], bool)
+    n_alive = int(alive.sum())
+    assert g["episode_time"] == pytest.approx(0.02 * n_alive)
+    assert g["fall"] == bool(np.any(alive & np.asarray(rec["fall"])))
+    counted = alive & (np.arange(75) >= 50)  # the first second left out
+    assert g["tracked_steps"] == int(counted.sum())
+    if counted.any():  # an untrained policy may fall before 1 s: then no step counts
+        lv = np.asarray(rec["lin_vel"])[counted]
+        assert g["mean_vx"] == pytest.approx(lv[:, 0].mean(), abs=1e-5)
+        assert g["lin_vel_error"] == pytest.approx(
+            np.linalg.norm(np.asarray(cmd[:2]) - lv, axis=-1).mean(), abs=1e-5)
+    # body-frame velocity: the world velocity turned by the base's yaw, checked on the last
+    # recorded step against MuJoCo's own frame
+    if alive[-1]:
+        v_world = np.asarray(rec["vel"])[-1]
+        R = mr._quat_to_mat(r.data.qpos[3:7])
+        np.testing.assert_allclose(rec["lin_vel"][-1], (R.T @ v_world)[:2], atol=1e-9)
+    assert res["metrics"]["min_d_obs"] == pytest.approx(10.0)
+
+
+def test_runner_command_inputs(g1_untrained, capsys):
+    from shc.deploy import mujoco_runner as mr
+
+    with pytest.raises(ValueError, match="needs a fixed command"):
+        mr.MujocoRunner(g1_untrained, mr.FLAT)
+    with pytest.raises(ValueError, match="flat' scenario only"):
+        mr.MujocoRunner(g1_untrained, "suspended", command=(0.5, 0.0, 0.0))
+    with pytest.raises(ValueError, match="3 finite numbers"):
+        mr.MujocoRunner(g1_untrained, mr.FLAT, command=(0.5, 0.0))
+    assert mr.main(["--policy", g1_untrained, "--scenario", "flat", "--command", "fast"]) == 2
+    assert "--command must be VX,VY,WZ" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="trial must be >= 0"):
+        mr.MujocoRunner(g1_untrained, "suspended", trial=-1)
+
+
+def test_sim2sim_grid_mujoco_side(g1_untrained):
+    """``bench.sim2sim_grid``'s C-MuJoCo half: trial i under command row i, the runner's
+    gait metrics per row, and the side-by-side table (here against itself)."""
+    from bench import sim2sim_grid
+    from shc.deploy import mujoco_runner as mr
+
+    cmds = np.array([[0.5, 0.0, 0.0], [0.0, 0.3, -0.2]], np.float32)
+    m = sim2sim_grid.run_mujoco(g1_untrained, cmds, 0.4, seed=1, log=lambda s: None)
+    assert set(m) >= {"fall", "episode_time", "lin_vel_error", "mean_vx", "tracked_steps"}
+    assert m["fall"].shape == (2,)
+    r = mr.MujocoRunner(g1_untrained, mr.FLAT, seed=1, lidar_noise=False, command=cmds[1],
+                        trial=1)
+    r.run(0.4)
+    assert r.gait_metrics()["episode_time"] == pytest.approx(m["episode_time"][1])
+    md = sim2sim_grid.markdown(cmds, m, m, 0.4).splitlines()
+    assert len(md) == 4 and md[2].startswith("| +0.50, +0.00, +0.00 |")
+
+
 def test_runner_rejects_toy_policy(tmp_path):
     from shc.deploy import mujoco_runner as mr
     from shc.envs import toy

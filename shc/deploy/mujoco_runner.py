@@ -1,8 +1,10 @@
 """Sim2sim: an exported ONNX policy walking an evaluation scenario in C MuJoCo.
 
     python -m shc.deploy.mujoco_runner --policy policy.onnx --scenario suspended \
-        [--seed 0] [--seconds 20] [--goal-speed 0.8] [--no-lidar-noise] [--viewer] \
-        [--video out.mp4] [--json result.json] [--keep-going]
+        [--seed 0] [--trial 0] [--seconds 20] [--goal-speed 0.8] [--no-lidar-noise] \
+        [--viewer] [--video out.mp4] [--json result.json] [--keep-going]
+    python -m shc.deploy.mujoco_runner --policy policy.onnx --scenario flat \
+        --command 0.5,0,0 [--seconds 10]      # the gait check under one fixed command
 
 A plain Python / NumPy 50 Hz loop on ``mujoco.MjData`` (no JAX environment):
 
@@ -13,9 +15,14 @@ A plain Python / NumPy 50 Hz loop on ``mujoco.MjData`` (no JAX environment):
   but neither the floor nor each other and robot self-contacts stay the shipped pairs).
   The MuJoCo default solver iterations (100 / 50) replace the MJX training settings
   (3 / 5); the timestep is the policy's ``sim_dt``.
-* Layout: ``shc.envs.scenarios.make_layout`` for trial key ``trial_keys(name, seed)[0]``
-  (the layout of ``shc.evaluate``'s trial 0), converted to NumPy once. People and other
-  moving obstacles advance at constant velocity each control step (mocap poses).
+* Layout: ``shc.envs.scenarios.make_layout`` for trial key ``trial_keys(name, seed)[trial]``
+  (the layout of ``shc.evaluate``'s trial ``--trial``, default 0), converted to NumPy once.
+  People and other moving obstacles advance at constant velocity each control step (mocap
+  poses). ``--scenario flat --command VX,VY,WZ`` is the gait check instead: the
+  obstacle-free joystick layout (``scenarios.joystick_layout``, as ``bench.command_grid``
+  uses for trial ``--trial``) under one fixed command, ended only by a fall or a
+  divergence; its metrics are those of the MJX gait check (``gait``: fall, time walked,
+  tracking errors after the first second, velocities reached).
 * Observations: the proprio history exactly as ``shc.envs.nav`` builds it (no
   observation noise: evaluation settings), the LiDAR from ``mj_multiRay`` over the
   Mid-360 rolling window with the sensor model in NumPy (:mod:`shc.deploy.lidar_np`;
@@ -48,6 +55,8 @@ from shc.deploy import lidar_np
 from shc.deploy.policy import OnnxPolicy
 
 OBSTACLE_BIT = 2
+FLAT = "flat"  # obstacle-free ground under a fixed --command (the gait check's layout)
+SETTLE_S = 1.0  # as shc.evaluate.JOYSTICK_SETTLE_S: the first second is left out of tracking
 FAR = 1.0e3
 DEFAULT_GOAL_SPEED = 0.8  # m/s, as shc.evaluate
 BOX, CAPSULE, CYLINDER, SPHERE = 0, 1, 2, 3  # shc.envs.obstacles kinds
@@ -155,22 +164,33 @@ def build_scene(slot_kinds, obstacles: dict | None = None, sim_dt: float = 0.004
                  default_qpos=np.array(m.key("knees_bent").qpos))
 
 
-def scenario_layout(name: str, seed: int, slot_kinds) -> dict:
-    """The scenario layout of trial 0 for ``seed`` as NumPy arrays (JAX used once here)."""
+def scenario_layout(name: str, seed: int, slot_kinds, trial: int = 0) -> dict:
+    """The layout of trial ``trial`` for ``seed`` as NumPy arrays (JAX used once here):
+    an evaluation scenario's (``shc.evaluate``'s trial), or for :data:`FLAT` the gait
+    check's obstacle-free joystick layout (``shc.evaluate --joystick``, ``bench.command_grid``:
+    the origin, that trial's random heading)."""
     import jax
 
     from shc.envs import scenarios as scen
 
-    if name not in scen.SCENARIOS:
+    if name not in scen.SCENARIOS and name != FLAT:
         raise ValueError(f"unknown scenario {name!r}; known scenarios: "
-                         f"{', '.join(scen.SCENARIOS)}")
-    key = scen.trial_keys(name, seed, 1)[0]
-    lay = jax.tree.map(np.asarray, scen.make_layout(name, key, tuple(slot_kinds)))
+                         f"{', '.join(scen.SCENARIOS)}, {FLAT} (obstacle-free, --command)")
+    if trial < 0:
+        raise ValueError(f"trial must be >= 0, got {trial}")
+    if name == FLAT:
+        key = scen.joystick_keys(seed, trial + 1)[trial]
+        lay = jax.tree.map(np.asarray, scen.joystick_layout(key, tuple(slot_kinds)))
+        limit = float(scen.JOYSTICK_TIME_S)
+    else:
+        key = scen.trial_keys(name, seed, trial + 1)[trial]
+        lay = jax.tree.map(np.asarray, scen.make_layout(name, key, tuple(slot_kinds)))
+        limit = float(scen.TIME_LIMIT_S[name])
     o = lay.obstacles
     return {"obstacles": {f: np.array(getattr(o, f)) for f in
                           ("kind", "pos", "yaw", "size", "vel", "active", "human")},
             "start": np.array(lay.start, np.float64), "goal": np.array(lay.goal, np.float64),
-            "joystick": bool(lay.joystick), "time_limit_s": float(scen.TIME_LIMIT_S[name])}
+            "joystick": bool(lay.joystick), "time_limit_s": limit}
 
 
 # ----------------------------------------------------------------------------- runner
@@ -179,8 +199,21 @@ class MujocoRunner:
 
     def __init__(self, policy: str | OnnxPolicy, scenario: str, seed: int = 0,
                  goal_speed: float = DEFAULT_GOAL_SPEED, lidar_noise: bool = True,
-                 iterations: int = 100, ls_iterations: int = 50):
+                 iterations: int = 100, ls_iterations: int = 50, command=None,
+                 trial: int = 0):
         from shc.envs import obstacles as obs_lib
+
+        if scenario == FLAT and command is None:
+            raise ValueError(f"scenario {FLAT!r} needs a fixed command (--command VX,VY,WZ)")
+        if scenario != FLAT and command is not None:
+            raise ValueError(f"--command drives the obstacle-free {FLAT!r} scenario only; "
+                             "the evaluation scenarios command the walk to their goal")
+        if command is not None:
+            command = np.asarray(command, np.float64).reshape(-1)
+            if command.shape != (3,) or not np.all(np.isfinite(command)):
+                raise ValueError(f"command must be 3 finite numbers (vx, vy m/s body frame, "
+                                 f"yaw rate rad/s), got {command.tolist()}")
+        self.fixed_command = command
 
         self.policy = policy if isinstance(policy, OnnxPolicy) else OnnxPolicy(policy)
         meta = self.policy.meta
@@ -200,7 +233,8 @@ class MujocoRunner:
         except KeyError as e:
             raise ValueError(f"policy metadata names an unknown obstacle kind {e}") from None
         self.scenario, self.seed, self.goal_speed = scenario, int(seed), float(goal_speed)
-        self.layout = scenario_layout(scenario, seed, self.slot_kinds)
+        self.trial = int(trial)
+        self.layout = scenario_layout(scenario, seed, self.slot_kinds, self.trial)
         self.scene = build_scene(self.slot_kinds, self.layout["obstacles"], self.sim_dt,
                                  iterations, ls_iterations)
         m = self.model = self.scene.model
@@ -263,14 +297,19 @@ class MujocoRunner:
             self.mount = lidar_np.sample_mount(self.sensor, self.rng)
         self.prev_qvel = np.zeros(self.nu)
         self.last_action = np.zeros(self.nu)
-        self.command = goal_command(qpos[:2], yaw, lay["goal"], self.goal_speed)
+        self.command = self._command(qpos[:2], yaw)
         self.history = None
         self.policy.reset()
         self.obs = self._observe(np.zeros(self.nu), first=True)
         self.done = False
         self.record = {k: [] for k in ("d_obs", "xy", "vel", "alive", "reached", "collision",
-                                       "fall", "diverged")}
+                                       "fall", "diverged", "cmd", "lin_vel", "yaw_rate")}
         return self.obs
+
+    def _command(self, pos_xy, yaw) -> np.ndarray:
+        if self.fixed_command is not None:
+            return self.fixed_command.copy()
+        return goal_command(pos_xy, yaw, self.layout["goal"], self.goal_speed)
 
     def _set_mocap(self):
         o, s = self.obst, self.scene
@@ -320,6 +359,7 @@ class MujocoRunner:
         """One control step (policy, obstacles, physics, observation, events)."""
         m, d = self.model, self.data
         action = np.asarray(self.policy(self.obs), np.float64)
+        cmd = self.command.copy()  # the one in the observation the action came from
         alive = not self.done
         o = self.obst
         o["pos"] = o["pos"] + np.where(o["active"][:, None], o["vel"] * self.ctrl_dt, 0.0)
@@ -337,8 +377,7 @@ class MujocoRunner:
         obs = self._observe(action.astype(np.float32)) if finite else self.obs
         qpos = d.qpos
         pos_xy = qpos[:2].copy()
-        self.command = goal_command(pos_xy, _yaw(qpos[3:7]), self.layout["goal"],
-                                    self.goal_speed)
+        self.command = self._command(pos_xy, _yaw(qpos[3:7]))
         rot = _quat_to_mat(qpos[3:7]) if finite else np.eye(3)
         up = rot[2, 2]
         fall = finite and (qpos[2] < self.min_height or up < self.min_up)
@@ -349,7 +388,10 @@ class MujocoRunner:
         rec = {"d_obs": min(d_obs, 10.0), "xy": pos_xy, "vel": d.qvel[:3].copy(),
                "alive": alive, "reached": alive and reached and not terminated,
                "collision": alive and collision, "fall": alive and fall,
-               "diverged": alive and not finite}
+               "diverged": alive and not finite, "cmd": cmd,
+               # body-frame base velocity and yaw rate after the step (as the gait check)
+               "lin_vel": (rot.T @ d.qvel[:3])[:2].copy() if finite else np.zeros(2),
+               "yaw_rate": float(d.qvel[5]) if finite else 0.0}
         for k, v in rec.items():
             self.record[k].append(v)
         if terminated or reached:
@@ -360,7 +402,8 @@ class MujocoRunner:
 
     def trajectory(self):
         from shc import metrics as metrics_lib
-        r = {k: list(v) for k, v in self.record.items()}
+        r = {k: list(v) for k, v in self.record.items()
+             if k not in ("cmd", "lin_vel", "yaw_rate")}  # the gait check's (gait_metrics)
         # Pad short episodes with not-alive rows (the metrics ignore them; their
         # pairwise differences need at least two rows).
         while r["alive"] and len(r["alive"]) < 3:
@@ -373,12 +416,39 @@ class MujocoRunner:
             fall=np.asarray(r["fall"], bool), diverged=np.asarray(r["diverged"], bool),
             start_xy=np.asarray(self.layout["start"][:2], np.float32))
 
+    def gait_metrics(self) -> dict:
+        """The gait check's metrics of the episode so far, as ``shc.evaluate``'s joystick
+        trials and ``bench.command_grid`` compute them in MJX: fall, diverged,
+        episode_time, the ``shc.metrics.tracking_errors`` (the first second after each
+        command change left out) and the velocities reached (mean_vx / mean_vy /
+        mean_yaw_rate)."""
+        from shc import metrics as metrics_lib
+        r = self.record
+        if not r["alive"]:
+            return {}
+        alive = np.asarray(r["alive"], bool)
+        m = metrics_lib.tracking_errors(np.asarray(r["cmd"], np.float32),
+                                        np.asarray(r["lin_vel"], np.float32),
+                                        np.asarray(r["yaw_rate"], np.float32), alive,
+                                        int(round(SETTLE_S / self.ctrl_dt)))
+        vx, vy = np.asarray(m.pop("mean_lin_vel"), np.float64)
+        out = {"fall": bool(np.any(alive & np.asarray(r["fall"]))),
+               "diverged": bool(np.any(alive & np.asarray(r["diverged"]))),
+               "episode_time": float(metrics_lib.episode_time(alive, self.ctrl_dt)),
+               "mean_vx": float(vx), "mean_vy": float(vy)}
+        out.update({k: (int(v) if k == "tracked_steps" else float(v)) for k, v in m.items()})
+        return out
+
     def metrics(self) -> dict:
         from shc import metrics as metrics_lib
         if not self.record["alive"]:
             return {}
         out = metrics_lib.trajectory_metrics(self.trajectory(), self.ctrl_dt)
-        return {k: (bool(v) if np.asarray(v).dtype == bool else float(v)) for k, v in out.items()}
+        out = {k: (bool(v) if np.asarray(v).dtype == bool else float(v)) for k, v in out.items()}
+        if self.scenario == FLAT:  # no goal: the gait check's metrics instead
+            out = {"gait": self.gait_metrics(), **{k: out[k] for k in ("fall", "min_d_obs")
+                                                   if k in out}}
+        return out
 
     def run(self, seconds: float | None = None, keep_going: bool = False, viewer: bool = False,
             video: str | None = None, realtime: bool | None = None) -> dict:
@@ -417,7 +487,9 @@ class MujocoRunner:
         if video:
             import mediapy
             mediapy.write_video(video, frames, fps=round(1.0 / self.ctrl_dt))
-        return {"scenario": self.scenario, "seed": self.seed, "steps": self.t,
+        return {"scenario": self.scenario, "seed": self.seed, "trial": self.trial,
+                "command": (None if self.fixed_command is None
+                            else self.fixed_command.tolist()), "steps": self.t,
                 "sim_seconds": self.t * self.ctrl_dt, "wall_seconds": wall,
                 "lidar_noise": self.has_lidar and self.lidar_noise,
                 "goal": self.layout["goal"].tolist(), "start": self.layout["start"].tolist(),
@@ -456,13 +528,28 @@ def _make_renderer(model, track_body: int):
     return renderer, cam
 
 
+def _strict_json(tree):
+    """NaN / inf floats -> None, recursively (strict JSON)."""
+    if isinstance(tree, dict):
+        return {k: _strict_json(v) for k, v in tree.items()}
+    if isinstance(tree, float) and not np.isfinite(tree):
+        return None
+    return tree
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m shc.deploy.mujoco_runner",
                                  description="Sim2sim of an exported ONNX policy in C MuJoCo.")
     ap.add_argument("--policy", required=True, help="exported .onnx (python -m shc.export)")
     ap.add_argument("--scenario", required=True,
-                    help="suspended | narrow | cluttered | dynamic | ablation")
-    ap.add_argument("--seed", type=int, default=0, help="layout seed (trial 0 of shc.evaluate)")
+                    help="suspended | narrow | cluttered | dynamic | ablation | flat "
+                         "(obstacle-free ground under a fixed --command)")
+    ap.add_argument("--seed", type=int, default=0, help="layout seed (as shc.evaluate)")
+    ap.add_argument("--trial", type=int, default=0,
+                    help="which trial's layout of that seed (default 0)")
+    ap.add_argument("--command", default=None,
+                    help="VX,VY,WZ: a fixed command (m/s body frame, rad/s) for the whole "
+                         "episode; only with --scenario flat (the gait check in C MuJoCo)")
     ap.add_argument("--seconds", type=float, default=None,
                     help="episode length (default: the scenario's time limit)")
     ap.add_argument("--goal-speed", type=float, default=DEFAULT_GOAL_SPEED)
@@ -485,16 +572,22 @@ def main(argv=None) -> int:
         if args.viewer and not _has_display():
             raise RuntimeError("--viewer needs a display (DISPLAY / WAYLAND_DISPLAY is not "
                                "set); use --video out.mp4 to render offscreen instead")
+        command = None
+        if args.command is not None:
+            try:
+                command = [float(v) for v in args.command.split(",")]
+            except ValueError:
+                raise ValueError(f"--command must be VX,VY,WZ (numbers), got {args.command!r}")
         runner = MujocoRunner(args.policy, args.scenario, args.seed, goal_speed=args.goal_speed,
                               lidar_noise=not args.no_lidar_noise, iterations=args.iterations,
-                              ls_iterations=args.ls_iterations)
+                              ls_iterations=args.ls_iterations, command=command,
+                              trial=args.trial)
         res = runner.run(args.seconds, keep_going=args.keep_going, viewer=args.viewer,
                          video=args.video)
     except (ValueError, RuntimeError, FileNotFoundError, ModuleNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    res["metrics"] = {k: (None if isinstance(v, float) and not np.isfinite(v) else v)
-                      for k, v in res["metrics"].items()}  # strict JSON: NaN -> null
+    res["metrics"] = _strict_json(res["metrics"])
     text = json.dumps(res, indent=1)
     print(text)
     if args.json:

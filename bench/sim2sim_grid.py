@@ -1,0 +1,125 @@
+"""Does the gait carry over to C MuJoCo? The command grid in MJX and in C MuJoCo, side by side.
+
+``bench.command_grid`` holds one fixed velocity command per flat-ground trial in the
+training simulator (MJX: feet-only contacts, 3 / 5 solver iterations, meshes stripped).
+This runs the same grid, trial for trial (same layouts: the gait check's origin and
+heading of trial i), through ``shc.deploy.mujoco_runner`` as well: the ONNX export of the
+same policy in C MuJoCo with the meshed Menagerie model, all its contact pairs and
+MuJoCo's default 100 / 50 solver iterations. Both with noise-free LiDAR and nominal
+parameters, as the evaluation. Per command and simulator: fell or not, time walked,
+linear-velocity tracking error (the first second left out) and the velocities reached.
+
+    python -m bench.sim2sim_grid --checkpoint training/locomotion/policy \
+        --vx -0.6,-0.3,0,0.5,1.0 --vy -0.4,0,0.4 --yaw 0 --seconds 10 --out s2s.json
+
+The ONNX graph is checked against the checkpoint's network first (``shc.export``'s
+check); a mismatch stops the run. Prints a markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+from bench import command_grid
+from shc import evaluate
+
+EXPORT_TOLERANCE = 1e-5
+
+
+def run_mujoco(onnx_path: str, commands: np.ndarray, seconds: float, seed: int = 0,
+               iterations: int = 100, ls_iterations: int = 50, log=print) -> dict:
+    """One C-MuJoCo flat-ground episode per command row (trial i for row i); returns
+    {metric: np.ndarray [N]} with the keys of ``MujocoRunner.gait_metrics``."""
+    from shc.deploy import mujoco_runner as mr
+    from shc.deploy.policy import OnnxPolicy
+
+    policy = OnnxPolicy(onnx_path)
+    rows = []
+    t0 = time.time()
+    for i, cmd in enumerate(np.asarray(commands, np.float64)):
+        runner = mr.MujocoRunner(policy, mr.FLAT, seed, lidar_noise=False,
+                                 iterations=iterations, ls_iterations=ls_iterations,
+                                 command=cmd, trial=i)
+        runner.run(seconds)
+        rows.append(runner.gait_metrics())
+    log(f"[sim2sim] {len(rows)} C-MuJoCo episodes of {seconds:g} s in {time.time() - t0:.1f} s")
+    return {k: np.array([r[k] for r in rows]) for k in rows[0]}
+
+
+def markdown(commands: np.ndarray, mjx: dict, muj: dict, seconds: float) -> str:
+    f = lambda x: "n/a" if not np.isfinite(x) else f"{x:+.2f}"  # noqa: E731
+
+    def cell(m, i):
+        walked = "fell at {:.1f} s".format(m["episode_time"][i]) if m["fall"][i] else "walked"
+        if m["diverged"][i]:
+            walked = "diverged at {:.1f} s".format(m["episode_time"][i])
+        err = m["lin_vel_error"][i]
+        return (f"{walked} | {'n/a' if not np.isfinite(err) else f'{err:.2f}'} | "
+                f"{f(m['mean_vx'][i])}, {f(m['mean_vy'][i])}, {f(m['mean_yaw_rate'][i])}")
+
+    lines = [f"| command vx, vy, wz | MJX ({seconds:g} s) | lin err | reached vx, vy, wz | "
+             "C MuJoCo | lin err | reached vx, vy, wz |",
+             "|---|---|---:|---|---|---:|---|"]
+    for i, c in enumerate(commands):
+        lines.append(f"| {c[0]:+.2f}, {c[1]:+.2f}, {c[2]:+.2f} | {cell(mjx, i)} | "
+                     f"{cell(muj, i)} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(prog="python -m bench.sim2sim_grid",
+                                 description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", required=True,
+                    help="[NAME=]run folder, checkpoints folder or policy export")
+    ap.add_argument("--vx", default="-0.6,-0.3,0,0.5,1.0")
+    ap.add_argument("--vy", default="-0.4,0,0.4")
+    ap.add_argument("--yaw", default="0")
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--iterations", type=int, default=100, help="C MuJoCo solver iterations")
+    ap.add_argument("--ls-iterations", type=int, default=50)
+    ap.add_argument("--out", default="", help="write both simulators' metrics as JSON here")
+    a = ap.parse_args(argv)
+    if not a.seconds > 0:
+        raise evaluate.ArgumentError(f"--seconds must be > 0, got {a.seconds}")
+    cmds = command_grid.grid_commands(command_grid._floats(a.vx), command_grid._floats(a.vy),
+                                      command_grid._floats(a.yaw))
+    policy = evaluate.checkpoint_policy(a.checkpoint)
+    path = a.checkpoint.split("=", 1)[1] if "=" in a.checkpoint else a.checkpoint
+    log = lambda s: print(s, file=sys.stderr)  # noqa: E731
+    from shc.deploy import onnx_export
+
+    with tempfile.TemporaryDirectory() as tmp:
+        onnx_path, _ = onnx_export.export_onnx(path, os.path.join(tmp, "policy.onnx"))
+        err = onnx_export.verify(path, onnx_path)
+        if not err <= EXPORT_TOLERANCE:
+            raise RuntimeError(f"the ONNX export of {path} differs from its network by {err:.3g} "
+                               f"(> {EXPORT_TOLERANCE:g}); C MuJoCo would not run this policy")
+        log(f"[sim2sim] ONNX export checked: max |onnx - jax| = {err:.2g}")
+        mjx = command_grid.run_grid(policy, cmds, a.seconds, a.seed, log=log)
+        muj = run_mujoco(onnx_path, cmds, a.seconds, a.seed, a.iterations, a.ls_iterations,
+                         log=log)
+    md = markdown(cmds, mjx, muj, a.seconds)
+    print(md)
+    keys = ("fall", "diverged", "episode_time", "lin_vel_error", "yaw_rate_error", "mean_vx",
+            "mean_vy", "mean_yaw_rate", "tracked_steps")
+    res = {"policy": policy.name, "checkpoint": path, "seconds": a.seconds, "seed": a.seed,
+           "mujoco_iterations": [a.iterations, a.ls_iterations], "export_error": err,
+           "commands": cmds.tolist(),
+           "mjx": {k: np.asarray(mjx[k]).tolist() for k in keys},
+           "mujoco": {k: np.asarray(muj[k]).tolist() for k in keys}, "markdown": md}
+    if a.out:
+        with open(a.out, "w") as fh:
+            json.dump(res, fh, indent=1)
+    return res
+
+
+if __name__ == "__main__":
+    main()
