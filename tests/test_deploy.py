@@ -400,6 +400,29 @@ def test_sim2sim_grid_mujoco_side(g1_untrained):
     assert len(md) == 4 and md[2].startswith("| +0.50, +0.00, +0.00 |")
 
 
+def test_sim2sim_scenarios(g1_untrained):
+    """``bench.sim2sim_scenarios``: C-MuJoCo trial i of a scenario is the runner's trial i,
+    MJX trials are read from an evaluation's results and bad inputs name the problem."""
+    from bench import sim2sim_scenarios as s2s
+    from shc.deploy import mujoco_runner as mr
+
+    muj = s2s.run(g1_untrained, ["suspended"], 2, seed=0, goal_speed=0.8, log=lambda s: None)
+    r = mr.MujocoRunner(g1_untrained, "suspended", 0, lidar_noise=False, trial=1)
+    np.testing.assert_equal(r.run()["metrics"], muj["suspended"][1])  # NaN == NaN here
+    fake = {"results": {"P": {"suspended": {"trials": muj["suspended"]}}}}
+    assert s2s.mjx_trials(fake, None, "suspended", 2) == muj["suspended"]
+    with pytest.raises(ValueError, match="fewer than --trials 3"):
+        s2s.mjx_trials(fake, None, "suspended", 3)
+    with pytest.raises(ValueError, match="no 'narrow' trials"):
+        s2s.mjx_trials(fake, "P", "narrow", 1)
+    with pytest.raises(ValueError, match="no policy 'Q'"):
+        s2s.mjx_trials(fake, "Q", "suspended", 1)
+    md = s2s.markdown({"suspended": muj["suspended"]}, muj)
+    assert "Outcomes agree in 2 of 2 trials" in md
+    with pytest.raises(ValueError, match="exactly one outcome"):
+        s2s.outcome({"success": True, "fall": True})
+
+
 def test_runner_rejects_toy_policy(tmp_path):
     from shc.deploy import mujoco_runner as mr
     from shc.envs import toy
