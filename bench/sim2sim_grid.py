@@ -33,6 +33,20 @@ from shc import evaluate
 EXPORT_TOLERANCE = 1e-5
 
 
+def export_checked(checkpoint: str, folder: str) -> tuple[str, float]:
+    """The ONNX export of ``checkpoint`` in ``folder`` and its max |ONNX - JAX| on random
+    inputs (``shc.export``'s check); a RuntimeError above :data:`EXPORT_TOLERANCE`."""
+    from shc.deploy import onnx_export
+
+    onnx_path, _ = onnx_export.export_onnx(checkpoint, os.path.join(folder, "policy.onnx"))
+    err = onnx_export.verify(checkpoint, onnx_path)
+    if not err <= EXPORT_TOLERANCE:
+        raise RuntimeError(f"the ONNX export of {checkpoint} differs from its network by "
+                           f"{err:.3g} (> {EXPORT_TOLERANCE:g}); C MuJoCo would not run this "
+                           "policy")
+    return onnx_path, err
+
+
 def run_mujoco(onnx_path: str, commands: np.ndarray, seconds: float, seed: int = 0,
                iterations: int = 100, ls_iterations: int = 50, log=print) -> dict:
     """One C-MuJoCo flat-ground episode per command row (trial i for row i); returns
@@ -94,14 +108,8 @@ def main(argv=None) -> dict:
     policy = evaluate.checkpoint_policy(a.checkpoint)
     path = a.checkpoint.split("=", 1)[1] if "=" in a.checkpoint else a.checkpoint
     log = lambda s: print(s, file=sys.stderr)  # noqa: E731
-    from shc.deploy import onnx_export
-
     with tempfile.TemporaryDirectory() as tmp:
-        onnx_path, _ = onnx_export.export_onnx(path, os.path.join(tmp, "policy.onnx"))
-        err = onnx_export.verify(path, onnx_path)
-        if not err <= EXPORT_TOLERANCE:
-            raise RuntimeError(f"the ONNX export of {path} differs from its network by {err:.3g} "
-                               f"(> {EXPORT_TOLERANCE:g}); C MuJoCo would not run this policy")
+        onnx_path, err = export_checked(path, tmp)
         log(f"[sim2sim] ONNX export checked: max |onnx - jax| = {err:.2g}")
         mjx = command_grid.run_grid(policy, cmds, a.seconds, a.seed, log=log)
         muj = run_mujoco(onnx_path, cmds, a.seconds, a.seed, a.iterations, a.ls_iterations,

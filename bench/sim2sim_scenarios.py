@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import tempfile
 import time
@@ -110,13 +109,10 @@ def main(argv=None) -> dict:
     names = [s for s in a.scenarios.split(",") if s]
     mjx = {n: mjx_trials(results, a.policy_name, n, a.trials) for n in names}
     log = lambda s: print(s, file=sys.stderr)  # noqa: E731
-    from shc.deploy import onnx_export
+    from bench.sim2sim_grid import export_checked
 
     with tempfile.TemporaryDirectory() as tmp:
-        onnx_path, _ = onnx_export.export_onnx(a.checkpoint, os.path.join(tmp, "policy.onnx"))
-        err = onnx_export.verify(a.checkpoint, onnx_path)
-        if not err <= 1e-5:
-            raise SystemExit(f"error: the ONNX export differs from the network by {err:.3g}")
+        onnx_path, err = export_checked(a.checkpoint, tmp)
         muj = run(onnx_path, names, a.trials, int(st["seed"]), float(st["goal_speed"]), log)
     md = markdown(mjx, muj)
     print(md)
