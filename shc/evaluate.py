@@ -238,9 +238,13 @@ def joystick_trial(env, env_params, policy_fn, policy_params, init_carry, layout
     diverged, episode_time, the :func:`shc.metrics.tracking_errors` (``settle_steps``
     after each command change left out), command_speed, and end_cmd_x / _y / _yaw: the
     command of the last running step, i.e. the one a fall came under."""
-    dt = float(env.cfg.ctrl_dt)
     r = joystick_rollout(env, env_params, policy_fn, policy_params, init_carry, layout,
                          key, num_steps)
+    return joystick_metrics(r, float(env.cfg.ctrl_dt), settle_steps)
+
+
+def joystick_metrics(r: dict, dt: float, settle_steps: int) -> dict:
+    """:func:`joystick_trial`'s metrics of one recorded :func:`joystick_rollout` ``r``."""
     m = metrics_lib.tracking_errors(r["cmd"], r["lin_vel"], r["yaw_rate"], r["alive"],
                                     settle_steps)
     alive = r["alive"]  # a prefix of the steps: frozen once the episode ended

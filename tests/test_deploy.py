@@ -367,6 +367,30 @@ def test_runner_flat_gait_check(g1_untrained):
     assert res["metrics"]["min_d_obs"] == pytest.approx(10.0)
 
 
+def test_runner_command_schedule_and_timing(g1_untrained):
+    """A [T, 3] schedule: the observation of control step t carries row t (the last row
+    after the end), and the recorded command of step t is the one its action came from.
+    In a goal-directed scenario the new observation carries the goal command of the new
+    pose, as ``shc.envs.nav`` does (``next_command``), not the previous pose's."""
+    from shc.deploy import mujoco_runner as mr
+
+    sched = np.stack([np.linspace(0.0, 0.5, 6), np.zeros(6), np.linspace(0.3, -0.3, 6)], -1)
+    r = mr.MujocoRunner(g1_untrained, mr.FLAT, lidar_noise=False, command=sched)
+    r.reset()
+    np.testing.assert_allclose(r.obs["proprio"][-1, -3:], sched[0], atol=1e-6)
+    for t in range(8):
+        r.step()
+        np.testing.assert_allclose(r.record["cmd"][t], sched[min(t, 5)])
+        np.testing.assert_allclose(r.obs["proprio"][-1, -3:], sched[min(t + 1, 5)], atol=1e-6)
+    g = mr.MujocoRunner(g1_untrained, "suspended", lidar_noise=False)
+    g.reset()
+    for _ in range(3):
+        g.step()
+        q = g.data.qpos
+        want = mr.goal_command(q[:2], mr._yaw(q[3:7]), g.layout["goal"], g.goal_speed)
+        np.testing.assert_allclose(g.obs["proprio"][-1, -3:], want, atol=1e-5)
+
+
 def test_runner_command_inputs(g1_untrained, capsys):
     from shc.deploy import mujoco_runner as mr
 
@@ -376,6 +400,10 @@ def test_runner_command_inputs(g1_untrained, capsys):
         mr.MujocoRunner(g1_untrained, "suspended", command=(0.5, 0.0, 0.0))
     with pytest.raises(ValueError, match="3 finite numbers"):
         mr.MujocoRunner(g1_untrained, mr.FLAT, command=(0.5, 0.0))
+    with pytest.raises(ValueError, match=r"\[T, 3\] schedule"):
+        mr.MujocoRunner(g1_untrained, mr.FLAT, command=np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="finite"):
+        mr.MujocoRunner(g1_untrained, mr.FLAT, command=(0.5, np.nan, 0.0))
     assert mr.main(["--policy", g1_untrained, "--scenario", "flat", "--command", "fast"]) == 2
     assert "--command must be VX,VY,WZ" in capsys.readouterr().err
     with pytest.raises(ValueError, match="trial must be >= 0"):

@@ -208,11 +208,14 @@ class MujocoRunner:
         if scenario != FLAT and command is not None:
             raise ValueError(f"--command drives the obstacle-free {FLAT!r} scenario only; "
                              "the evaluation scenarios command the walk to their goal")
-        if command is not None:
-            command = np.asarray(command, np.float64).reshape(-1)
-            if command.shape != (3,) or not np.all(np.isfinite(command)):
+        if command is not None:  # (3,): fixed; (T, 3): row t from control step t on
+            command = np.asarray(command, np.float64)
+            if (command.ndim not in (1, 2) or command.shape[-1] != 3 or command.size == 0
+                    or not np.all(np.isfinite(command))):
                 raise ValueError(f"command must be 3 finite numbers (vx, vy m/s body frame, "
-                                 f"yaw rate rad/s), got {command.tolist()}")
+                                 f"yaw rate rad/s), or a [T, 3] schedule of them; got shape "
+                                 f"{command.shape}")
+            command = command.reshape(-1, 3)
         self.fixed_command = command
 
         self.policy = policy if isinstance(policy, OnnxPolicy) else OnnxPolicy(policy)
@@ -307,8 +310,9 @@ class MujocoRunner:
         return self.obs
 
     def _command(self, pos_xy, yaw) -> np.ndarray:
-        if self.fixed_command is not None:
-            return self.fixed_command.copy()
+        """The command in the observation of control step ``self.t``."""
+        if self.fixed_command is not None:  # a schedule's last row holds after its end
+            return self.fixed_command[min(self.t, len(self.fixed_command) - 1)].copy()
         return goal_command(pos_xy, yaw, self.layout["goal"], self.goal_speed)
 
     def _set_mocap(self):
@@ -374,10 +378,11 @@ class MujocoRunner:
         if finite:
             mujoco.mj_kinematics(m, d)  # sensor / site poses at the new state
         self.t += 1
-        obs = self._observe(action.astype(np.float32)) if finite else self.obs
         qpos = d.qpos
         pos_xy = qpos[:2].copy()
-        self.command = self._command(pos_xy, _yaw(qpos[3:7]))
+        if finite:  # as the env: the new observation carries the command for the next action
+            self.command = self._command(pos_xy, _yaw(qpos[3:7]))
+        obs = self._observe(action.astype(np.float32)) if finite else self.obs
         rot = _quat_to_mat(qpos[3:7]) if finite else np.eye(3)
         up = rot[2, 2]
         fall = finite and (qpos[2] < self.min_height or up < self.min_up)
@@ -489,7 +494,9 @@ class MujocoRunner:
             mediapy.write_video(video, frames, fps=round(1.0 / self.ctrl_dt))
         return {"scenario": self.scenario, "seed": self.seed, "trial": self.trial,
                 "command": (None if self.fixed_command is None
-                            else self.fixed_command.tolist()), "steps": self.t,
+                            else self.fixed_command[0].tolist() if len(self.fixed_command) == 1
+                            else f"schedule of {len(self.fixed_command)} steps"),
+                "steps": self.t,
                 "sim_seconds": self.t * self.ctrl_dt, "wall_seconds": wall,
                 "lidar_noise": self.has_lidar and self.lidar_noise,
                 "goal": self.layout["goal"].tolist(), "start": self.layout["start"].tolist(),
