@@ -11,6 +11,11 @@ linear-velocity tracking error (the first second left out) and the velocities re
 
     python -m bench.sim2sim_grid --checkpoint training/locomotion/policy \
         --vx -0.6,-0.3,0,0.5,1.0 --vy -0.4,0,0.4 --yaw 0 --seconds 10 --out s2s.json
+    python -m bench.sim2sim_grid --checkpoint training/locomotion/policy --joystick 30
+
+``--joystick N`` runs the gait check itself instead (``shc.evaluate --joystick N``: 20 s
+episodes, commands sampled and resampled by the env) in MJX, records the command of every
+step, and replays those schedules in C MuJoCo.
 
 The ONNX graph is checked against the checkpoint's network first (``shc.export``'s
 check); a mismatch stops the run. Prints a markdown table.
@@ -49,15 +54,16 @@ def export_checked(checkpoint: str, folder: str) -> tuple[str, float]:
 
 def run_mujoco(onnx_path: str, commands: np.ndarray, seconds: float, seed: int = 0,
                iterations: int = 100, ls_iterations: int = 50, log=print) -> dict:
-    """One C-MuJoCo flat-ground episode per command row (trial i for row i); returns
-    {metric: np.ndarray [N]} with the keys of ``MujocoRunner.gait_metrics``."""
+    """One C-MuJoCo flat-ground episode per command row (trial i for row i; a row is a
+    fixed command [3] or a schedule [T, 3]); returns {metric: np.ndarray [N]} with the
+    keys of ``MujocoRunner.gait_metrics``."""
     from shc.deploy import mujoco_runner as mr
     from shc.deploy.policy import OnnxPolicy
 
     policy = OnnxPolicy(onnx_path)
     rows = []
     t0 = time.time()
-    for i, cmd in enumerate(np.asarray(commands, np.float64)):
+    for i, cmd in enumerate(np.asarray(commands, np.float64)):  # [3] or a schedule [T, 3]
         runner = mr.MujocoRunner(policy, mr.FLAT, seed, lidar_noise=False,
                                  iterations=iterations, ls_iterations=ls_iterations,
                                  command=cmd, trial=i)
@@ -65,6 +71,54 @@ def run_mujoco(onnx_path: str, commands: np.ndarray, seconds: float, seed: int =
         rows.append(runner.gait_metrics())
     log(f"[sim2sim] {len(rows)} C-MuJoCo episodes of {seconds:g} s in {time.time() - t0:.1f} s")
     return {k: np.array([r[k] for r in rows]) for k in rows[0]}
+
+
+def mjx_joystick(policy: evaluate.Policy, trials: int, seed: int, seconds: float,
+                 log=print) -> tuple[dict, np.ndarray]:
+    """The gait check's ``trials`` flat-ground joystick episodes in MJX (as ``shc.evaluate
+    --joystick``: the env samples and resamples the commands) -> ({metric: [N]} of
+    :func:`shc.evaluate.joystick_metrics`, f32 [N, T, 3] the command each step acted on)."""
+    import jax
+
+    dt = float(policy.env_cfg.ctrl_dt)
+    settle = int(round(evaluate.JOYSTICK_SETTLE_S / dt))
+    env, num_steps, layouts, reset_keys = evaluate.joystick_batch(policy.env_cfg, trials,
+                                                                  seed, seconds)
+
+    def one(env_params, params, carry, layout, key):
+        r = evaluate.joystick_rollout(env, env_params, policy.policy_fn, params, carry, layout,
+                                      key, num_steps)
+        return evaluate.joystick_metrics(r, dt, settle), r["cmd"]
+
+    t0 = time.time()
+    run = jax.jit(jax.vmap(one, (0, None, None, 0, 0)))
+    env_params = evaluate.strongly_typed(evaluate.trial_params(evaluate.eval_params(env), trials))
+    m, cmds = jax.device_get(run(env_params, policy.params, policy.init_carry, layouts,
+                                 reset_keys))
+    log(f"[sim2sim] MJX: {trials} joystick trials x {num_steps} steps in "
+        f"{time.time() - t0:.1f} s (compile included)")
+    m = {k: np.asarray(v) for k, v in m.items()}
+    m["mean_vx"], m["mean_vy"] = m.pop("mean_lin_vel").T
+    return m, np.asarray(cmds)
+
+
+def markdown_joystick(mjx: dict, muj: dict, seconds: float) -> str:
+    f = lambda x: "n/a" if not np.isfinite(x) else f"{x:.2f}"  # noqa: E731
+
+    def cell(m, i):
+        walked = f"fell at {m['episode_time'][i]:.1f} s" if m["fall"][i] else "walked"
+        return f"{walked} | {f(m['lin_vel_error'][i])} | {f(m['yaw_rate_error'][i])}"
+
+    n = len(mjx["fall"])
+    lines = [f"| trial | MJX ({seconds:g} s) | lin err | yaw err | C MuJoCo | lin err | "
+             "yaw err |", "|---:|---|---:|---:|---|---:|---:|"]
+    lines += [f"| {i} | {cell(mjx, i)} | {cell(muj, i)} |" for i in range(n)]
+    mean = lambda m, k: f(np.nanmean(np.asarray(m[k], np.float64)))  # noqa: E731
+    lines.append(f"\nFalls: MJX {int(np.sum(mjx['fall']))} of {n}, C MuJoCo "
+                 f"{int(np.sum(muj['fall']))} of {n}; mean linear error {mean(mjx, 'lin_vel_error')} "
+                 f"/ {mean(muj, 'lin_vel_error')} m/s, yaw-rate error "
+                 f"{mean(mjx, 'yaw_rate_error')} / {mean(muj, 'yaw_rate_error')} rad/s.")
+    return "\n".join(lines)
 
 
 def markdown(commands: np.ndarray, mjx: dict, muj: dict, seconds: float) -> str:
@@ -95,32 +149,48 @@ def main(argv=None) -> dict:
     ap.add_argument("--vx", default="-0.6,-0.3,0,0.5,1.0")
     ap.add_argument("--vy", default="-0.4,0,0.4")
     ap.add_argument("--yaw", default="0")
-    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--joystick", type=int, default=0,
+                    help="N > 0: instead of the grid, the gait check's N joystick episodes "
+                         "(shc.evaluate --joystick N), their MJX commands replayed in C MuJoCo")
+    ap.add_argument("--seconds", type=float, default=None,
+                    help="episode length (default 10 s for the grid, 20 s for --joystick)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--iterations", type=int, default=100, help="C MuJoCo solver iterations")
     ap.add_argument("--ls-iterations", type=int, default=50)
     ap.add_argument("--out", default="", help="write both simulators' metrics as JSON here")
     a = ap.parse_args(argv)
-    if not a.seconds > 0:
-        raise evaluate.ArgumentError(f"--seconds must be > 0, got {a.seconds}")
-    cmds = command_grid.grid_commands(command_grid._floats(a.vx), command_grid._floats(a.vy),
-                                      command_grid._floats(a.yaw))
+    from shc.envs import scenarios as scen
+
+    if a.joystick < 0:
+        raise evaluate.ArgumentError(f"--joystick must be >= 0, got {a.joystick}")
+    seconds = a.seconds if a.seconds is not None else (
+        scen.JOYSTICK_TIME_S if a.joystick else 10.0)
+    if not seconds > 0:
+        raise evaluate.ArgumentError(f"--seconds must be > 0, got {seconds}")
     policy = evaluate.checkpoint_policy(a.checkpoint)
     path = a.checkpoint.split("=", 1)[1] if "=" in a.checkpoint else a.checkpoint
     log = lambda s: print(s, file=sys.stderr)  # noqa: E731
     with tempfile.TemporaryDirectory() as tmp:
         onnx_path, err = export_checked(path, tmp)
         log(f"[sim2sim] ONNX export checked: max |onnx - jax| = {err:.2g}")
-        mjx = command_grid.run_grid(policy, cmds, a.seconds, a.seed, log=log)
-        muj = run_mujoco(onnx_path, cmds, a.seconds, a.seed, a.iterations, a.ls_iterations,
+        if a.joystick:
+            mjx, cmds = mjx_joystick(policy, a.joystick, a.seed, seconds, log=log)
+        else:
+            cmds = command_grid.grid_commands(command_grid._floats(a.vx),
+                                              command_grid._floats(a.vy),
+                                              command_grid._floats(a.yaw))
+            mjx = command_grid.run_grid(policy, cmds, seconds, a.seed, log=log)
+        muj = run_mujoco(onnx_path, cmds, seconds, a.seed, a.iterations, a.ls_iterations,
                          log=log)
-    md = markdown(cmds, mjx, muj, a.seconds)
+    md = (markdown_joystick(mjx, muj, seconds) if a.joystick
+          else markdown(cmds, mjx, muj, seconds))
     print(md)
     keys = ("fall", "diverged", "episode_time", "lin_vel_error", "yaw_rate_error", "mean_vx",
             "mean_vy", "mean_yaw_rate", "tracked_steps")
-    res = {"policy": policy.name, "checkpoint": path, "seconds": a.seconds, "seed": a.seed,
-           "mujoco_iterations": [a.iterations, a.ls_iterations], "export_error": err,
-           "commands": cmds.tolist(),
+    res = {"policy": policy.name, "checkpoint": path, "seconds": seconds, "seed": a.seed,
+           "joystick": a.joystick, "mujoco_iterations": [a.iterations, a.ls_iterations],
+           "export_error": err,
+           "commands": None if a.joystick else cmds.tolist(),
            "mjx": {k: np.asarray(mjx[k]).tolist() for k in keys},
            "mujoco": {k: np.asarray(muj[k]).tolist() for k in keys}, "markdown": md}
     if a.out:
