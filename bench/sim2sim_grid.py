@@ -113,7 +113,10 @@ def markdown_joystick(mjx: dict, muj: dict, seconds: float) -> str:
     lines = [f"| trial | MJX ({seconds:g} s) | lin err | yaw err | C MuJoCo | lin err | "
              "yaw err |", "|---:|---|---:|---:|---|---:|---:|"]
     lines += [f"| {i} | {cell(mjx, i)} | {cell(muj, i)} |" for i in range(n)]
-    mean = lambda m, k: f(np.nanmean(np.asarray(m[k], np.float64)))  # noqa: E731
+    def mean(m, k):  # over the trials with a tracking error (NaN: no step counted)
+        v = np.asarray(m[k], np.float64)
+        return f(v[np.isfinite(v)].mean()) if np.isfinite(v).any() else "n/a"
+
     lines.append(f"\nFalls: MJX {int(np.sum(mjx['fall']))} of {n}, C MuJoCo "
                  f"{int(np.sum(muj['fall']))} of {n}; mean linear error {mean(mjx, 'lin_vel_error')} "
                  f"/ {mean(muj, 'lin_vel_error')} m/s, yaw-rate error "

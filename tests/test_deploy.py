@@ -428,6 +428,25 @@ def test_sim2sim_grid_mujoco_side(g1_untrained):
     assert len(md) == 4 and md[2].startswith("| +0.50, +0.00, +0.00 |")
 
 
+def test_sim2sim_joystick_replay(g1_untrained):
+    """``bench.sim2sim_grid --joystick``'s C-MuJoCo half: trial i replays schedule i, and
+    the table counts the falls of each simulator."""
+    from bench import sim2sim_grid
+    from shc.deploy import mujoco_runner as mr
+
+    rng = np.random.default_rng(0)
+    sched = np.repeat(rng.uniform(-0.5, 0.5, (2, 2, 3)), 10, axis=1)  # 2 trials x 20 steps
+    m = sim2sim_grid.run_mujoco(g1_untrained, sched, 0.4, seed=0, log=lambda s: None)
+    r = mr.MujocoRunner(g1_untrained, mr.FLAT, lidar_noise=False, command=sched[1], trial=1)
+    r.run(0.4)
+    np.testing.assert_allclose(np.asarray(r.record["cmd"]), sched[1][:len(r.record["cmd"])])
+    assert r.gait_metrics()["episode_time"] == pytest.approx(m["episode_time"][1])
+    fake = dict(m, fall=np.array([True, False]), episode_time=np.array([0.2, 0.4]))
+    md = sim2sim_grid.markdown_joystick(fake, m, 0.4)
+    assert "| 0 | fell at 0.2 s |" in md
+    assert f"Falls: MJX 1 of 2, C MuJoCo {int(np.sum(m['fall']))} of 2" in md
+
+
 def test_sim2sim_scenarios(g1_untrained):
     """``bench.sim2sim_scenarios``: C-MuJoCo trial i of a scenario is the runner's trial i,
     MJX trials are read from an evaluation's results and bad inputs name the problem."""
