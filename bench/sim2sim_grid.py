@@ -75,31 +75,15 @@ def run_mujoco(onnx_path: str, commands: np.ndarray, seconds: float, seed: int =
 
 def mjx_joystick(policy: evaluate.Policy, trials: int, seed: int, seconds: float,
                  log=print) -> tuple[dict, np.ndarray]:
-    """The gait check's ``trials`` flat-ground joystick episodes in MJX (as ``shc.evaluate
-    --joystick``: the env samples and resamples the commands) -> ({metric: [N]} of
-    :func:`shc.evaluate.joystick_metrics`, f32 [N, T, 3] the command each step acted on)."""
-    import jax
-
-    dt = float(policy.env_cfg.ctrl_dt)
-    settle = int(round(evaluate.JOYSTICK_SETTLE_S / dt))
-    env, num_steps, layouts, reset_keys = evaluate.joystick_batch(policy.env_cfg, trials,
-                                                                  seed, seconds)
-
-    def one(env_params, params, carry, layout, key):
-        r = evaluate.joystick_rollout(env, env_params, policy.policy_fn, params, carry, layout,
-                                      key, num_steps)
-        return evaluate.joystick_metrics(r, dt, settle), r["cmd"]
-
-    t0 = time.time()
-    run = jax.jit(jax.vmap(one, (0, None, None, 0, 0)))
-    env_params = evaluate.strongly_typed(evaluate.trial_params(evaluate.eval_params(env), trials))
-    m, cmds = jax.device_get(run(env_params, policy.params, policy.init_carry, layouts,
-                                 reset_keys))
-    log(f"[sim2sim] MJX: {trials} joystick trials x {num_steps} steps in "
-        f"{time.time() - t0:.1f} s (compile included)")
-    m = {k: np.asarray(v) for k, v in m.items()}
+    """The gait check's ``trials`` flat-ground joystick episodes in MJX, the very program
+    of ``shc.evaluate --joystick`` (:func:`shc.evaluate.run_joystick`; the env samples and
+    resamples the commands) -> ({metric: [N]}, f32 [N, T, 3] the command each step acted
+    on)."""
+    m = evaluate.run_joystick(policy, trials, seed, seconds=seconds, log=log,
+                              with_commands=True)
+    cmds = m.pop("cmd")
     m["mean_vx"], m["mean_vy"] = m.pop("mean_lin_vel").T
-    return m, np.asarray(cmds)
+    return m, cmds
 
 
 def markdown_joystick(mjx: dict, muj: dict, seconds: float) -> str:

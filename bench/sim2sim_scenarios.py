@@ -24,7 +24,8 @@ import time
 
 import numpy as np
 
-OUTCOMES = ("success", "collision", "fall", "diverged", "timeout")
+from shc.metrics import OUTCOMES
+
 FIELDS = ("episode_time", "min_d_obs", "time_unsafe", "time_uncomfortable")
 
 

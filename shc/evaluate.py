@@ -259,17 +259,23 @@ def joystick_metrics(r: dict, dt: float, settle_steps: int) -> dict:
 
 
 def make_joystick_sweep(env, policy_fn: Callable, num_steps: int, settle_steps: int,
-                        mesh=None) -> Callable:
+                        mesh=None, with_commands: bool = False) -> Callable:
     """``sweep(env_params, policy_params, init_carry, layouts, keys) -> metrics {name:
-    [N]}`` of :func:`joystick_trial`, jitted, the trials split over ``mesh``. The env
+    [N]}`` of :func:`joystick_trial`, jitted, the trials split over ``mesh``
+    (``with_commands``: also ``cmd`` [N, T, 3], the command each step acted on, for
+    ``bench.sim2sim_grid --joystick`` to replay). The env
     params are per trial (leading axis N; :func:`trial_params` repeats one set): the gait
     check and ``bench.command_grid`` (a pinned command per trial) run the same program.
     The sweep makes them strongly typed first (:func:`strongly_typed`), so that how a
     caller built them does not pick the program."""
 
     def one(env_params, policy_params, init_carry, layout, key):
-        return joystick_trial(env, env_params, policy_fn, policy_params, init_carry, layout,
-                              key, num_steps, settle_steps)
+        if not with_commands:
+            return joystick_trial(env, env_params, policy_fn, policy_params, init_carry,
+                                  layout, key, num_steps, settle_steps)
+        r = joystick_rollout(env, env_params, policy_fn, policy_params, init_carry, layout,
+                             key, num_steps)
+        return dict(joystick_metrics(r, float(env.cfg.ctrl_dt), settle_steps), cmd=r["cmd"])
 
     call = sharded_vmap(one, (0, None, None, 0, 0), mesh)
 
@@ -311,17 +317,18 @@ JOYSTICK_SETTLE_S = 1.0  # seconds after a command change left out of the tracki
 
 
 def run_joystick(policy: Policy, trials: int, seed: int, *, seconds: float | None = None,
-                 log=print, mesh=None) -> dict:
+                 log=print, mesh=None, with_commands: bool = False) -> dict:
     """The gait check of one MJX policy: ``trials`` flat-ground joystick episodes of
     ``scenarios.JOYSTICK_TIME_S`` at nominal env params (commands from the env's
     ``cmd_*`` ranges, resampled every ``cmd_resample`` steps). Returns per-trial
-    metrics {name: np.ndarray [trials]}."""
+    metrics {name: np.ndarray [trials]} (``with_commands``: and ``cmd`` [trials, T, 3])."""
     dt = float(policy.env_cfg.ctrl_dt)
     seconds = scen.JOYSTICK_TIME_S if seconds is None else float(seconds)
     env, num_steps, layouts, reset_keys = joystick_batch(policy.env_cfg, trials, seed, seconds)
     t0 = time.time()
     sweep = make_joystick_sweep(env, policy.policy_fn, num_steps,
-                                int(round(JOYSTICK_SETTLE_S / dt)), mesh=mesh)
+                                int(round(JOYSTICK_SETTLE_S / dt)), mesh=mesh,
+                                with_commands=with_commands)
     m = jax.device_get(sweep(trial_params(eval_params(env), trials), policy.params,
                              policy.init_carry, layouts, reset_keys))
     log(f"[eval] {policy.name}: {trials} joystick trials x {num_steps} steps in "
@@ -519,7 +526,7 @@ def summarize(m: dict) -> dict:
     out = {"trials": int(len(next(iter(m.values()))))}
     for k in metrics_lib.METRIC_NAMES:
         v = np.asarray(m[k], np.float64)
-        if k in ("success", "collision", "fall", "diverged", "timeout"):
+        if k in metrics_lib.OUTCOMES:
             out[f"{k}_rate"] = float(v.mean()) if len(v) else None
             continue
         fin = v[np.isfinite(v)]

@@ -49,8 +49,8 @@ UNSAFE_DISTANCE = 0.6  # m: D_obs below this is the paper's "unsafe space"
 COMFORT_DISTANCE = 1.2  # m: [0.6, 1.2) is "uncomfortable but safe" (social distance)
 INTERACTION_RANGE = 2.4  # m: approach speeds count within this D_obs
 
-METRIC_NAMES = ("success", "collision", "fall", "diverged", "timeout", "time_unsafe",
-                "time_uncomfortable", "min_d_obs", "episode_time", "time_to_goal",
+OUTCOMES = ("success", "collision", "fall", "diverged", "timeout")  # one per trial (outcome)
+METRIC_NAMES = OUTCOMES + ("time_unsafe", "time_uncomfortable", "min_d_obs", "episode_time", "time_to_goal",
                 "path_length", "mean_speed", "approach_speed_mean", "approach_speed_max",
                 "accel_rms", "jerk_rms")
 
