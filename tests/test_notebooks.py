@@ -3,7 +3,6 @@
 import os
 import pathlib
 import shutil
-import sys
 
 import pytest
 
