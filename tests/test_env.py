@@ -169,6 +169,53 @@ def test_segment_segment_distance_against_mujoco():
             assert abs(got - ref) < 1e-4, (got, ref)
 
 
+def test_segment_segment_distance_with_a_point_against_mujoco():
+    """Either segment a point (a sphere's core): against MuJoCo's sphere-capsule distance."""
+    rng = np.random.default_rng(2)
+    f = jax.jit(geometry.segment_segment_distance)
+    # The case that was wrong: segment (0,0,0)-(1,0,0), point (0.5,1,0) -> 1.0 (was 1.118).
+    seg, pt = (jnp.zeros(3), jnp.array([1.0, 0, 0])), jnp.array([0.5, 1.0, 0])
+    np.testing.assert_allclose(float(f(*seg, pt, pt)), 1.0, atol=1e-6)
+    np.testing.assert_allclose(float(f(pt, pt, *seg)), 1.0, atol=1e-6)
+    for _ in range(20):
+        p = rng.uniform(-0.5, 0.5, (3, 3))
+        spec = mujoco.MjSpec()
+        spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.01, 0, 0],
+                                fromto=list(p[0]) + list(p[1]))
+        spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.01, 0, 0],
+                                pos=list(p[2]))
+        m = spec.compile()
+        d = mujoco.MjData(m)
+        mujoco.mj_forward(m, d)
+        ref = mujoco.mj_geomDistance(m, d, 0, 1, 10.0, np.zeros(6)) + 0.02
+        a, b, c = map(jnp.asarray, p.astype(np.float32))
+        if ref > 1e-3:
+            assert abs(float(f(a, b, c, c)) - ref) < 1e-4, (float(f(a, b, c, c)), ref)
+            assert abs(float(f(c, c, a, b)) - ref) < 1e-4, (float(f(c, c, a, b)), ref)
+
+
+def test_link_contact_force_per_geom(g1_env):
+    """k * depth per sample point: 3 points for a capsule along a wall, 1 for a sphere."""
+    env, k, depth = g1_env, g1_env.cfg.link_stiffness, 0.01
+    half, radius = np.asarray(env._geom_half), np.asarray(env._geom_radius)
+    for i, points in ((int(np.argmin(half)), 1), (int(np.argmax(half)), 3)):
+        assert (half[i] == 0) == (points == 1)  # the G1 has both: pelvis/head spheres
+        seg_a = np.full((half.size, 3), 100.0, np.float32)
+        seg_a[:, 0] += 3 * np.arange(half.size)  # far apart, far from the wall
+        seg_b = seg_a.copy()
+        seg_a[i], seg_b[i] = (0.0, -half[i], 1.0), (0.0, half[i], 1.0)
+        o = obs_lib.empty()  # slot 0 a box; its face at x = radius - depth
+        o = o.replace(pos=o.pos.at[0].set(jnp.array([radius[i] - depth + 0.5, 0.0, 1.0])),
+                      size=o.size.at[0].set(jnp.array([0.5, 2.0, 2.0])),
+                      active=o.active.at[0].set(True))
+        force, hit = env._link_contacts(jnp.asarray(seg_a), jnp.asarray(seg_b), o)
+        force = np.asarray(force)
+        assert bool(hit)
+        np.testing.assert_allclose(np.abs(force[i]), [points * k * depth, 0, 0], rtol=1e-3,
+                                   atol=1e-3)
+        assert np.all(np.delete(force, i, axis=0) == 0.0)
+
+
 # ------------------------------------------------------------------ rewards and costs
 def _quantities(**kw):
     z3, z29 = jnp.zeros(3), jnp.zeros(29)

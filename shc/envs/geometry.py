@@ -131,6 +131,8 @@ def segment_segment_distance(p1, q1, p2, q2):
     eps = 1e-12
     denom = a * e - b * b
     s = jnp.where(denom > eps, jnp.clip((b * f - c * e) / jnp.maximum(denom, eps), 0.0, 1.0), 0.0)
+    # The second segment a point (e = 0): the first's closest point to it, s = clamp(-c / a).
+    s = jnp.where(e > eps, s, jnp.clip(-c / jnp.maximum(a, eps), 0.0, 1.0))
     s = jnp.where(a > eps, s, 0.0)
     t = jnp.where(e > eps, (b * s + f) / jnp.maximum(e, eps), 0.0)
     # Re-clamp t, then recompute s for the clamped t (Ericson, Real-Time Collision Detection 5.1.9).

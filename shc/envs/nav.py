@@ -211,6 +211,11 @@ class NavEnv:
         self._geom_half = jnp.asarray(np.where(is_box, size[:, 0], np.where(is_cap, size[:, 1], 0.0)),
                                       jnp.float32)
         self._geom_radius = jnp.asarray(np.where(is_box, 0.02, size[:, 0]), jnp.float32)
+        # Contact sample points per geom (ends and middle of its core segment); a sphere's
+        # three coincide, so it counts its one point once.
+        self._contact_weight = jnp.asarray(
+            np.where((np.asarray(self._geom_half) > 0)[:, None], 1.0, [[0.0, 1.0, 0.0]]),
+            jnp.float32)
         index = {g: i for i, g in enumerate(inf.robot_geom_ids.tolist())}
         self._self_pairs = jnp.asarray(np.array([[index[a], index[b]] for a, b in inf.self_pairs],
                                                 np.int32).reshape(-1, 2))
@@ -382,11 +387,17 @@ class NavEnv:
         return jnp.any(d < self._geom_radius[i] + self._geom_radius[j])
 
     def _link_contacts(self, seg_a, seg_b, o: obs_lib.Obstacles):
-        """Penetration of each robot collision geom into obstacles -> forces [L, 3], any."""
+        """Penetration of each robot collision geom into obstacles -> forces [L, 3], any.
+
+        A geom's force is ``link_stiffness`` times the penetration depth along the obstacle
+        normal, summed over its sample points: both ends and the middle of its core
+        segment (a sphere: its centre, once) and over the obstacles.
+        """
         pts = jnp.stack([seg_a, 0.5 * (seg_a + seg_b), seg_b], 1)  # [L, 3, 3]
         L = pts.shape[0]
         d, n = geometry.point_distance_normal(pts.reshape(-1, 3), o)  # [L*3, K], [L*3, K, 3]
         depth = jnp.maximum(0.0, jnp.repeat(self._geom_radius, 3)[:, None] - d)  # [L*3, K]
+        depth = depth * self._contact_weight.reshape(-1)[:, None]
         force = self.cfg.link_stiffness * jnp.sum(depth[..., None] * n, axis=1)  # [L*3, 3]
         force = force.reshape(L, 3, 3).sum(1)
         return force, jnp.any(depth > 0.0)
