@@ -399,6 +399,28 @@ def test_mjx_rollout_agrees_with_c_mujoco(g1_env, g1_fns):
     assert np.abs(d.qpos[7:] - g1_env.info.default_qpos[7:]).max() > 0.05
 
 
+def test_poses_after_a_step_are_at_the_new_qpos(g1_env, g1_fns):
+    """The LiDAR mount and the link geoms the env reads after a step sit where C MuJoCo's
+    mj_kinematics puts them for the new qpos (mjx.step alone leaves them a substep behind)."""
+    reset, step = g1_fns
+    p = nominal_params(g1_env)
+    s = reset(p, jax.random.split(jax.random.PRNGKey(5), 2))
+    actions = 0.3 * jax.random.normal(jax.random.PRNGKey(6), (3, 2, 29))
+    for t in range(3):
+        s = step(p, s, actions[t])
+    m = g1_env.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(s.data.qpos[0], np.float64)
+    d.mocap_pos[:] = np.asarray(s.data.mocap_pos[0])
+    mujoco.mj_kinematics(m, d)
+    geoms = np.asarray(g1_env.info.robot_geom_ids)
+    np.testing.assert_allclose(np.asarray(s.data.site_xpos[0]), d.site_xpos, atol=2e-5)
+    np.testing.assert_allclose(np.asarray(s.data.geom_xpos[0, geoms]), d.geom_xpos[geoms],
+                               atol=2e-5)
+    # The base moved > 5x the tolerance in the last substep: stale poses would not pass.
+    assert np.abs(np.asarray(s.data.qvel[0, :3])).max() * g1_env.cfg.sim_dt > 1e-4
+
+
 def test_nan_in_one_env_is_reset_and_counted(g1_env, g1_fns):
     reset, step = g1_fns
     p = g1_env.default_params()

@@ -82,6 +82,11 @@ def default_config() -> ml_collections.ConfigDict:
     # 1.0 (default): the raw one-step finite difference (the paper does not say how a_k is
     # measured); below 1 it filters the gait's step-to-step oscillation (an addition).
     c.base_acc_ema = 1.0
+    # mjx.step computes poses before it integrates, so after the substeps the body, geom and
+    # site poses (LiDAR mount, link segments) are one substep behind qpos. True: recompute
+    # them (mjx.kinematics, mjx.com_pos) at the new qpos before observing, as the C-MuJoCo
+    # runner does (mj_kinematics); False: the one-substep-old poses (before 2026-12-18).
+    c.refresh_kinematics = True
     c.lidar = ml_collections.ConfigDict(dict(enabled=False))
     c.layout = scenarios.default_training_config()
     c.curriculum = curriculum_lib.default_config()
@@ -483,6 +488,8 @@ class NavEnv:
         finite = (jnp.all(jnp.isfinite(new_data.qpos)) & jnp.all(jnp.isfinite(new_data.qvel))
                   & (jnp.max(jnp.abs(new_data.qvel)) < 1e3))
         new_data = jax.tree.map(lambda a, b: jnp.where(finite, a, b), new_data, state.data)
+        if self.cfg.refresh_kinematics:  # poses at the new qpos (see default_config)
+            new_data = mjx.com_pos(mx, mjx.kinematics(mx, new_data))
 
         # Commands: goal-directed rule, or joystick resampling.
         pos_xy = new_data.qpos[:2]
