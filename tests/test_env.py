@@ -399,10 +399,13 @@ def test_mjx_rollout_agrees_with_c_mujoco(g1_env, g1_fns):
     assert np.abs(d.qpos[7:] - g1_env.info.default_qpos[7:]).max() > 0.05
 
 
-def test_poses_after_a_step_are_at_the_new_qpos(g1_env, g1_fns):
-    """The LiDAR mount and the link geoms the env reads after a step sit where C MuJoCo's
-    mj_kinematics puts them for the new qpos (mjx.step alone leaves them a substep behind)."""
+def test_poses_after_a_step_and_refresh_poses(g1_env, g1_fns):
+    """After a step the env's poses are a substep behind the new qpos (mjx.step computes
+    them before it integrates; env.refresh_kinematics=False, the default);
+    NavEnv.refresh_poses (refresh_kinematics=True) puts the LiDAR mount and the link geoms
+    where C MuJoCo's mj_kinematics puts them for that qpos."""
     reset, step = g1_fns
+    assert not g1_env.cfg.refresh_kinematics
     p = nominal_params(g1_env)
     s = reset(p, jax.random.split(jax.random.PRNGKey(5), 2))
     actions = 0.3 * jax.random.normal(jax.random.PRNGKey(6), (3, 2, 29))
@@ -414,11 +417,13 @@ def test_poses_after_a_step_are_at_the_new_qpos(g1_env, g1_fns):
     d.mocap_pos[:] = np.asarray(s.data.mocap_pos[0])
     mujoco.mj_kinematics(m, d)
     geoms = np.asarray(g1_env.info.robot_geom_ids)
-    np.testing.assert_allclose(np.asarray(s.data.site_xpos[0]), d.site_xpos, atol=2e-5)
-    np.testing.assert_allclose(np.asarray(s.data.geom_xpos[0, geoms]), d.geom_xpos[geoms],
+    stale = np.abs(np.asarray(s.data.geom_xpos[0, geoms]) - d.geom_xpos[geoms]).max()
+    assert stale > 2e-4, stale  # the base moved that much in the last substep
+    mx = g1_env._model(jax.tree.map(lambda a: a[0], s.info.sys))
+    fresh = jax.jit(g1_env.refresh_poses)(mx, jax.tree.map(lambda a: a[0], s.data))
+    np.testing.assert_allclose(np.asarray(fresh.site_xpos), d.site_xpos, atol=2e-5)
+    np.testing.assert_allclose(np.asarray(fresh.geom_xpos[geoms]), d.geom_xpos[geoms],
                                atol=2e-5)
-    # The base moved > 5x the tolerance in the last substep: stale poses would not pass.
-    assert np.abs(np.asarray(s.data.qvel[0, :3])).max() * g1_env.cfg.sim_dt > 1e-4
 
 
 def test_nan_in_one_env_is_reset_and_counted(g1_env, g1_fns):

@@ -83,10 +83,11 @@ def default_config() -> ml_collections.ConfigDict:
     # measured); below 1 it filters the gait's step-to-step oscillation (an addition).
     c.base_acc_ema = 1.0
     # mjx.step computes poses before it integrates, so after the substeps the body, geom and
-    # site poses (LiDAR mount, link segments) are one substep behind qpos. True: recompute
-    # them (mjx.kinematics, mjx.com_pos) at the new qpos before observing, as the C-MuJoCo
-    # runner does (mj_kinematics); False: the one-substep-old poses (before 2026-12-18).
-    c.refresh_kinematics = True
+    # site poses (LiDAR mount, link segments) are one 4 ms substep behind qpos. True:
+    # recompute them at the new qpos before observing (NavEnv.refresh_poses), as the C-MuJoCo
+    # runner does (mj_kinematics); it made the CPU compile of the step ~30 % longer.
+    # False (default; every policy so far was trained so): the one-substep-old poses.
+    c.refresh_kinematics = False
     c.lidar = ml_collections.ConfigDict(dict(enabled=False))
     c.layout = scenarios.default_training_config()
     c.curriculum = curriculum_lib.default_config()
@@ -356,6 +357,11 @@ class NavEnv:
         bias = self._biasprm0.at[:, 1].multiply(kp).at[:, 2].multiply(kd)
         return SysParams(fr, mass, inertia, arm, fl, gain, bias)
 
+    @staticmethod
+    def refresh_poses(mx: mjx.Model, data: mjx.Data) -> mjx.Data:
+        """Body, geom and site poses, subtree COMs and motion dofs at ``data.qpos``."""
+        return mjx.com_pos(mx, mjx.kinematics(mx, data))
+
     def _model(self, sys: SysParams) -> mjx.Model:
         return self.mjx_model.replace(
             pair_friction=sys.pair_friction, body_mass=sys.body_mass,
@@ -489,7 +495,7 @@ class NavEnv:
                   & (jnp.max(jnp.abs(new_data.qvel)) < 1e3))
         new_data = jax.tree.map(lambda a, b: jnp.where(finite, a, b), new_data, state.data)
         if self.cfg.refresh_kinematics:  # poses at the new qpos (see default_config)
-            new_data = mjx.com_pos(mx, mjx.kinematics(mx, new_data))
+            new_data = self.refresh_poses(mx, new_data)
 
         # Commands: goal-directed rule, or joystick resampling.
         pos_xy = new_data.qpos[:2]
