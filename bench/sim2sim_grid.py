@@ -97,14 +97,16 @@ def markdown_joystick(mjx: dict, muj: dict, seconds: float) -> str:
     lines = [f"| trial | MJX ({seconds:g} s) | lin err | yaw err | C MuJoCo | lin err | "
              "yaw err |", "|---:|---|---:|---:|---|---:|---:|"]
     lines += [f"| {i} | {cell(mjx, i)} | {cell(muj, i)} |" for i in range(n)]
+
     def mean(m, k):  # over the trials with a tracking error (NaN: no step counted)
         v = np.asarray(m[k], np.float64)
         return f(v[np.isfinite(v)].mean()) if np.isfinite(v).any() else "n/a"
 
+    lin, yaw = "lin_vel_error", "yaw_rate_error"
     lines.append(f"\nFalls: MJX {int(np.sum(mjx['fall']))} of {n}, C MuJoCo "
-                 f"{int(np.sum(muj['fall']))} of {n}; mean linear error {mean(mjx, 'lin_vel_error')} "
-                 f"/ {mean(muj, 'lin_vel_error')} m/s, yaw-rate error "
-                 f"{mean(mjx, 'yaw_rate_error')} / {mean(muj, 'yaw_rate_error')} rad/s.")
+                 f"{int(np.sum(muj['fall']))} of {n}; mean linear error {mean(mjx, lin)} / "
+                 f"{mean(muj, lin)} m/s, yaw-rate error {mean(mjx, yaw)} / {mean(muj, yaw)} "
+                 "rad/s.")
     return "\n".join(lines)
 
 

@@ -270,12 +270,10 @@ def make_joystick_sweep(env, policy_fn: Callable, num_steps: int, settle_steps: 
     caller built them does not pick the program."""
 
     def one(env_params, policy_params, init_carry, layout, key):
-        if not with_commands:
-            return joystick_trial(env, env_params, policy_fn, policy_params, init_carry,
-                                  layout, key, num_steps, settle_steps)
         r = joystick_rollout(env, env_params, policy_fn, policy_params, init_carry, layout,
                              key, num_steps)
-        return dict(joystick_metrics(r, float(env.cfg.ctrl_dt), settle_steps), cmd=r["cmd"])
+        m = joystick_metrics(r, float(env.cfg.ctrl_dt), settle_steps)
+        return dict(m, cmd=r["cmd"]) if with_commands else m
 
     call = sharded_vmap(one, (0, None, None, 0, 0), mesh)
 

@@ -50,9 +50,10 @@ COMFORT_DISTANCE = 1.2  # m: [0.6, 1.2) is "uncomfortable but safe" (social dist
 INTERACTION_RANGE = 2.4  # m: approach speeds count within this D_obs
 
 OUTCOMES = ("success", "collision", "fall", "diverged", "timeout")  # one per trial (outcome)
-METRIC_NAMES = OUTCOMES + ("time_unsafe", "time_uncomfortable", "min_d_obs", "episode_time", "time_to_goal",
-                "path_length", "mean_speed", "approach_speed_mean", "approach_speed_max",
-                "accel_rms", "jerk_rms")
+METRIC_NAMES = OUTCOMES + (
+    "time_unsafe", "time_uncomfortable", "min_d_obs", "episode_time", "time_to_goal",
+    "path_length", "mean_speed", "approach_speed_mean", "approach_speed_max", "accel_rms",
+    "jerk_rms")
 
 
 def _f(x):
