@@ -28,8 +28,8 @@
   unsafe / uncomfortable space, minimum D_obs, time to goal, path length, mean
   speed, approach speed, acceleration / jerk RMS).
 * Outputs in ``--out``: ``results.md`` (also printed: success % per scenario per
-  policy as the paper's Table II; unsafe / uncomfortable seconds on the ablation
-  course as Table I; a details table), ``results.json`` (settings, layouts and every
+  policy as the paper's Table III; unsafe / uncomfortable seconds on the ablation
+  course as its Table II; a details table), ``results.json`` (settings, layouts and every
   trial's numbers) and ``trajectories_<scenario>.png`` (top-down paths of all
   policies on the same layouts, obstacles drawn as footprints: the paper's Fig. 3).
 
@@ -105,27 +105,45 @@ def default_env_config() -> ml_collections.ConfigDict:
 
 
 def env_config_from_dict(env: dict | None) -> ml_collections.ConfigDict:
-    """The env config: ``nav.default_config()`` updated with a saved ``env`` section."""
+    """The env config: ``nav.default_config()`` updated with a saved ``env`` section.
+
+    Raises ValueError if that section is of another env (``kind`` not ``"g1"``, e.g. the
+    toy CMDP's): the evaluation scenarios are G1 scenes."""
+    kind = (env or {}).get("kind", "g1")
+    if kind != "g1":
+        raise ValueError(f"the checkpoint's env.kind is {kind!r}: the evaluation scenarios "
+                         "and probes need a policy trained on the G1 env (env.kind 'g1')")
     base = default_env_config().to_dict()
     return ml_collections.ConfigDict(_deep_update(base, env or {}))
 
 
 def find_config_json(checkpoint_dir: str) -> dict | None:
-    """The full training config saved with a checkpoint: ``config.json`` in the dir or
-    up to two parents (a workdir's ``checkpoints/`` or ``policy/``), else the config
-    inside a policy export's ``policy.json``; None if there is none."""
+    """The full training config saved with a checkpoint: the one the checkpoint itself
+    holds (a policy export's ``policy.json``; the metadata of the latest step of an Orbax
+    checkpoint folder or of a workdir's ``checkpoints/``), else ``config.json`` in the
+    dir or up to two parents; None if there is none.
+
+    The checkpoint's own config comes first: a run folder's ``config.json`` is its last
+    launch's, which an older checkpoint of the run or an export copied elsewhere need not
+    share."""
+    from shc.agents import checkpoint as ckpt_lib  # lazy: orbax only for checkpoints
+
     d = os.path.abspath(checkpoint_dir)
+    if ckpt_lib.is_export(d):
+        meta, _ = ckpt_lib._read_export(d)
+        if isinstance(meta.get("config"), dict):
+            return meta["config"]
+    else:
+        found = ckpt_lib._find_checkpoint_dir(d)
+        if found is not None:
+            meta = ckpt_lib.Checkpointer(found, max_to_keep=None, read_only=True).read_meta()
+            if isinstance(meta.get("config"), dict):
+                return meta["config"]
     for cand in (d, os.path.dirname(d), os.path.dirname(os.path.dirname(d))):
         p = os.path.join(cand, "config.json")
         if os.path.isfile(p):
             with open(p) as f:
                 return json.load(f)
-    p = os.path.join(d, "policy.json")
-    if os.path.isfile(p):
-        with open(p) as f:
-            meta = json.load(f)
-        if isinstance(meta.get("config"), dict):
-            return meta["config"]
     return None
 
 
@@ -432,8 +450,12 @@ def scripted_policies(which: str = "scripted") -> list[Policy]:
 
 
 def checkpoint_policy(spec: str) -> Policy:
-    """``[NAME=]DIR`` -> a Policy via ``shc.agents.load_policy`` (imported lazily)."""
-    name, _, path = spec.rpartition("=")
+    """``[NAME=]DIR`` -> a Policy via ``shc.agents.load_policy`` (imported lazily). A
+    ``spec`` that is an existing path, or whose part before the first ``=`` holds a
+    ``/``, is all ``DIR`` (a folder name may hold ``=``)."""
+    name, sep, path = spec.partition("=")
+    if not sep or "/" in name or os.path.exists(spec):  # a path, maybe holding "="
+        name, path = "", spec
     if not name:
         name = os.path.basename(os.path.normpath(path)) or path
     try:
@@ -469,7 +491,7 @@ def make_batch(scenarios: Sequence[str], trials: int, ablation_runs: int, seed: 
         k = scen.trial_keys(name, seed, m)
         layouts.append(scen.make_layouts(name, k, slot_kinds))
         keys.append(jax.vmap(lambda kk: jax.random.fold_in(kk, RESET_SALT))(k))
-        lim = int(max_steps) if max_steps else scen.time_limit_steps(name, ctrl_dt)
+        lim = int(max_steps) if max_steps is not None else scen.time_limit_steps(name, ctrl_dt)
         limit_steps[name] = lim
         limits.append(np.full(m, lim, np.int32))
         slices[name] = slice(n, n + m)
@@ -563,6 +585,15 @@ def evaluate(policies: Sequence[Policy], scenarios: Sequence[str], *, trials: in
         if s not in scen.SCENARIOS:
             raise ArgumentError(f"unknown scenario {s!r}; known scenarios: "
                              f"{', '.join(scen.SCENARIOS)}")
+    if len(set(scenarios)) != len(scenarios):
+        raise ArgumentError(f"scenarios must be unique: {list(scenarios)}")
+    if any(s != "ablation" for s in scenarios) and trials < 1:
+        raise ArgumentError(f"trials per scenario must be >= 1, got {trials}")
+    if "ablation" in scenarios and ablation_runs < 1:
+        raise ArgumentError(f"ablation runs must be >= 1, got {ablation_runs}")
+    if max_steps is not None and max_steps < 1:
+        raise ArgumentError(f"max steps must be >= 1 (or None: each scenario's time limit), "
+                            f"got {max_steps}")
     if not policies:
         raise ArgumentError("no policy to evaluate: give --checkpoint and/or --policy scripted")
     if joystick_trials < 0:
@@ -661,7 +692,7 @@ def _val(d, fmt="{:.2f}"):
     return "n/a" if d is None or d.get("mean") is None else fmt.format(d["mean"])
 
 
-# What the paper reports (its Table II: success over 30 trials per scenario; Table III:
+# What the paper reports (its Table III: success over 30 trials per scenario; Table II:
 # seconds in unsafe / uncomfortable space on the 6 m course, 10 runs), printed beside ours.
 PAPER_METHODS = ("PPO-RewardShaping", "P3O", "P3O-CBF")
 PAPER_SUCCESS = {"suspended": (0.20, 0.90, 0.83), "narrow": (0.0, 0.33, 0.60),
@@ -872,13 +903,26 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _checkpoint_error() -> type:
+    """``shc.agents.checkpoint.CheckpointError`` (ValueError where that does not import:
+    :func:`checkpoint_policy` then says why)."""
+    try:
+        from shc.agents.checkpoint import CheckpointError
+    except ImportError:
+        return ValueError
+    return CheckpointError
+
+
 def main(argv: Sequence[str] | None = None) -> dict:
     args = build_parser().parse_args(argv)
     try:
         scenarios = parse_scenarios(args.scenarios)
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
-    policies = [checkpoint_policy(c) for c in args.checkpoint]
+    try:
+        policies = [checkpoint_policy(c) for c in args.checkpoint]
+    except (ValueError, _checkpoint_error()) as e:
+        raise SystemExit(f"error: --checkpoint: {e}") from None
     for w in args.policy:
         policies += [p for p in scripted_policies(w) if p.name not in {q.name for q in policies}]
     if not policies:

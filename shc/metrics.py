@@ -12,7 +12,7 @@ after each control step ``t = 0 .. T-1``:
   ends counts; every step after it is ignored, so arrays may be padded freely;
 * ``dt``: control period (s).
 
-Definitions (one each; the paper's Table I uses the first two):
+Definitions (one each; the paper's Table II uses the first two):
 
 * ``time_unsafe``: seconds with ``D_obs < 0.6`` m (:data:`UNSAFE_DISTANCE`);
 * ``time_uncomfortable``: seconds with ``0.6 <= D_obs < 1.2`` m (:data:`COMFORT_DISTANCE`);

@@ -5,7 +5,7 @@
 
 * ``--config.env.kind``: ``"g1"`` (``shc.envs.nav.NavEnv``, imported lazily) or
   ``"toy"`` (``shc.envs.toy.ToyEnv``).
-* The workdir gets ``config.json`` (the config of the latest launch),
+* The workdir gets ``config.json`` (the config of the latest launch that started),
   ``checkpoints/<step>/`` (Orbax, the last ``train.keep_checkpoints``), ``tb/``
   (TensorBoard event files) and, at the end, ``policy/`` (inference export, see
   ``shc.agents.load_policy``).
@@ -163,7 +163,8 @@ def close_killed_chunk(workdir: str, resumed_step: int | None, log=print) -> dic
     behind; the next launch resumes from that checkpoint and appends the line here,
     marked ``killed: true``, so the log keeps one line per chunk with contiguous steps.
     ``end_step`` is set to the checkpoint resumed from (``resumed_step``) if the two
-    differ (a kill between the save and the line), with a ``note`` saying so."""
+    differ (a kill while the checkpoint of the line's step was written), with a ``note``
+    saying so."""
     path = os.path.join(workdir, CHUNK_PARTIAL)
     if not os.path.exists(path):
         return None
@@ -175,8 +176,8 @@ def close_killed_chunk(workdir: str, resumed_step: int | None, log=print) -> dic
         return None
     rec["killed"] = True
     if rec.get("end_step") != resumed_step:
-        rec["note"] = (f"killed between a checkpoint and its chunk line: end_step corrected "
-                       f"from {rec.get('end_step')} to the checkpoint resumed from")
+        rec["note"] = (f"killed while writing the checkpoint of step {rec.get('end_step')}: "
+                       "end_step corrected to the checkpoint resumed from")
         rec["end_step"] = int(resumed_step)
         rec["end_env_steps"] = int(resumed_step) * int(rec["num_envs"]) * int(rec["unroll_length"])
     log_path = os.path.join(workdir, "chunks.jsonl")
@@ -219,8 +220,9 @@ class _StopFlag:
 
 def env_config_changes(source: str, env_cfg) -> list[str]:
     """``"key: saved -> now"`` for each env config leaf (dotted key) that differs between
-    the config saved with ``source`` (a run folder's ``config.json`` or an export's
-    ``policy.json``, as :func:`shc.evaluate.find_config_json` finds it) and ``env_cfg``;
+    the config saved with ``source`` (an export's or the latest checkpoint's own, else a
+    run folder's ``config.json``, as :func:`shc.evaluate.find_config_json` finds it) and
+    ``env_cfg``;
     ``[]`` if ``source`` has no saved config. A key only one side has shows ``(absent)``
     on the other (a config written before the key existed)."""
     from shc.evaluate import find_config_json
@@ -298,13 +300,12 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
     if not main_proc:
         log = lambda s: None  # noqa: E731 - process 0 reports for everyone
     workdir = os.path.abspath(workdir)
-    # what a resumed run's env config changes against its previous launch (said below)
-    resume_changes = (env_config_changes(workdir, cfg.env) if main_proc and os.path.isfile(
-        os.path.join(workdir, "config.json")) else [])
+    # what a resumed run's env config changes against its latest checkpoint (said below)
+    resume_changes = (env_config_changes(workdir, cfg.env) if main_proc and any(
+        os.path.exists(os.path.join(workdir, n)) for n in ("config.json", "checkpoints"))
+        else [])
     if main_proc:
         os.makedirs(workdir, exist_ok=True)
-        ckpt_lib._atomic_write(os.path.join(workdir, "config.json"),
-                               json.dumps(ckpt_lib.config_to_dict(cfg), indent=2).encode())
     parallel.sync("shc_train_workdir")
     env = make_env(cfg.env)
     learner = make_learner(env, cfg)
@@ -337,7 +338,7 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
         else:
             log(f"resumed from step {int(state.train_steps)}")
         state = _resumed_learning_rate(state, cfg, log)
-        _warn_env_changes(log, resume_changes, "this run's last launch")
+        _warn_env_changes(log, resume_changes, "the checkpoint resumed from")
     else:
         state = learner.init(key)
         log(f"initialized {cfg.get('variant', '')} run: {B} envs x {T} steps, "
@@ -369,6 +370,10 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
                     f"{float(np.mean(np.exp(params['log_std']))):.3f})")
 
     if main_proc:
+        # this launch's config, written once the resume or warm start has accepted it (a
+        # refused launch leaves the run's config.json as its last accepted launch wrote it)
+        ckpt_lib._atomic_write(os.path.join(workdir, "config.json"),
+                               json.dumps(ckpt_lib.config_to_dict(cfg), indent=2).encode())
         close_killed_chunk(workdir, ckpt.latest_step(), log)
         from tensorboardX import SummaryWriter
 
@@ -414,11 +419,14 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
         return rec
 
     def save(at: int) -> None:
-        """Checkpoint, then this chunk's line as of it (kept if the chunk is killed)."""
-        ckpt.save(at, state, cfg, learner.spec)
+        """This chunk's line as of step ``at`` (kept if the chunk is killed), then the
+        checkpoint. The line comes first: a chunk killed while its checkpoint is written
+        still leaves a line, whose ``end_step`` the next launch corrects to the checkpoint
+        it resumes from (:func:`close_killed_chunk`)."""
         if main_proc:
             ckpt_lib._atomic_write(partial_path, json.dumps(
                 chunk(at, stopped_by_signal=False, killed=True), sort_keys=True).encode())
+        ckpt.save(at, state, cfg, learner.spec)
         log(f"checkpoint at step {at}")
 
     with _StopFlag() as stop:

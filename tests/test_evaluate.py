@@ -512,6 +512,12 @@ def test_cli_bad_arguments_fail_clearly():
         evaluate.main(["--policy", "scripted", "--scenarios", "suspended,stairs"])
     with pytest.raises(SystemExit, match="nothing to evaluate"):
         evaluate.main(["--scenarios", "suspended"])
+    for extra, msg in ((["--scenarios", "narrow,narrow"], "scenarios must be unique"),
+                       (["--scenarios", "narrow", "--trials", "0"], "trials per scenario"),
+                       (["--scenarios", "ablation", "--ablation-runs", "0"], "ablation runs"),
+                       (["--scenarios", "narrow", "--max-steps", "0"], "max steps must be")):
+        with pytest.raises(SystemExit, match=f"error: {msg}"):
+            evaluate.main(["--policy", "blind"] + extra)
 
 
 def test_cli_scripted_writes_table_json_and_plots(tmp_path):

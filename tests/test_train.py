@@ -349,7 +349,7 @@ def test_resume_takes_a_constant_learning_rate_from_the_config(tmp_path):
     lines = []
     s = train_lib.train(copy.deepcopy(cfg), str(tmp_path / "run"), log=lines.append)
     assert any(x.startswith("learning rate continues at") for x in lines), lines
-    assert ("warning: the env config differs from this run's last launch in 1 key(s): "
+    assert ("warning: the env config differs from the checkpoint resumed from in 1 key(s): "
             "goal_bonus: 2.0 -> 3.0") in lines, lines
 
 
@@ -501,6 +501,12 @@ def test_mismatched_checkpoint_names_the_mismatch(setup, saved, tmp_path):
     r = ckpt_lib.Checkpointer(d, include_env_state=False).restore(
         jax.eval_shape(l5.init, jax.random.PRNGKey(0)), cfg5, l5.spec)
     assert r.rollout is None
+    # another variant: a run changes variant by a warm start (train.init_from), not a resume
+    cfg7 = copy.deepcopy(cfg)
+    cfg7.variant = "locomotion"
+    with pytest.raises(CheckpointError, match=r'variant: checkpoint has "toy"'):
+        ckpt_lib.Checkpointer(d).restore(jax.eval_shape(learner.init, jax.random.PRNGKey(0)),
+                                         cfg7, learner.spec)
     # harmless changes (learning rate, training length) are accepted
     cfg6 = copy.deepcopy(cfg)
     cfg6.agent.learning_rate = 1e-4
@@ -610,6 +616,71 @@ def test_policy_export_holds_the_actor_only(setup, saved, tmp_path):
     ckpt_lib.export_policy(str(tmp_path / "bad"), bad, host.normalizer, cfg, learner.spec)
     with pytest.raises(CheckpointError, match="does not match its config"):
         load_policy(str(tmp_path / "bad"))
+
+
+def test_a_killed_export_leaves_one_readable_policy(setup, saved, tmp_path, monkeypatch):
+    """Re-exporting over an export: a process killed before the new pair's first rename
+    leaves the old export, one killed between the two renames the new one (its
+    ``policy.json`` still staged beside it); never a blob beside another blob's checksum."""
+    cfg, env, learner = setup
+    _, host = saved
+    obs = jax.tree.map(lambda x: x[0], host.rollout.env_state.obs)
+
+    def act(path):
+        policy, params, carry = load_policy(path)
+        return np.asarray(jax.jit(policy)(params, carry, obs)[0])
+
+    old_params = jax.tree.map(np.asarray, jax.device_get(host.params))
+    new_params = dict(old_params, actor=jax.tree.map(lambda x: x * 0.5, old_params["actor"]))
+    real_replace = os.replace
+
+    class Killed(Exception):
+        pass
+
+    refs = [ckpt_lib.export_policy(str(tmp_path / f"ref_{i}"), p, host.normalizer, cfg,
+                                   learner.spec) for i, p in enumerate((old_params, new_params))]
+    assert not np.array_equal(act(refs[0]), act(refs[1]))
+    for renames_done in (0, 1):  # the old export remains; the new one is complete
+        d = str(tmp_path / f"after_{renames_done}")
+        ckpt_lib.export_policy(d, old_params, host.normalizer, cfg, learner.spec)
+        calls = []
+
+        def dying_replace(a, b, calls=calls, n=renames_done):
+            if a.endswith(ckpt_lib.NEXT_SUFFIX) and os.path.dirname(b) == d:
+                if len(calls) == n:
+                    raise Killed
+                calls.append(b)
+            return real_replace(a, b)
+
+        monkeypatch.setattr(os, "replace", dying_replace)
+        with pytest.raises(Killed):
+            ckpt_lib.export_policy(d, new_params, host.normalizer, cfg, learner.spec)
+        monkeypatch.setattr(os, "replace", real_replace)
+        np.testing.assert_array_equal(act(d), act(refs[renames_done]))
+        ckpt_lib.export_policy(d, new_params, host.normalizer, cfg, learner.spec)  # recovers
+        assert not any(n.endswith(ckpt_lib.NEXT_SUFFIX) for n in os.listdir(d))
+        np.testing.assert_array_equal(act(d), act(refs[1]))
+
+
+def test_evaluation_refuses_a_policy_of_another_env(setup, saved, tmp_path):
+    """The scenarios are G1 scenes: a toy export is refused with its env.kind named, also
+    from a folder whose name holds '=' (the whole path, not a NAME= prefix). The export's
+    own config is the one read, not a config.json beside it (a later launch's)."""
+    from shc import evaluate
+
+    cfg, env, learner = setup
+    _, host = saved
+    d = str(tmp_path / "lr=3e-3")
+    ckpt_lib.export_policy(d, host.params, host.normalizer, cfg, learner.spec)
+    (tmp_path / "config.json").write_text(json.dumps({"env": {"kind": "g1"}}))
+    assert evaluate.find_config_json(d)["env"]["kind"] == "toy"
+    for spec in (d, f"TOY={d}"):
+        with pytest.raises(ValueError, match="env.kind is 'toy'"):
+            evaluate.checkpoint_policy(spec)
+    with pytest.raises(SystemExit, match="error: --checkpoint: .*env.kind is 'toy'"):
+        evaluate.main(["--checkpoint", d, "--scenarios", "suspended"])
+    with pytest.raises(SystemExit, match="error: --checkpoint: .*holds neither"):
+        evaluate.main(["--checkpoint", str(tmp_path / "missing"), "--scenarios", "suspended"])
 
 
 def test_p3o_learns_toy_cmdp(setup):
@@ -804,6 +875,50 @@ def test_commit_id_flags_a_tree_that_differs_from_its_commit(tmp_path, monkeypat
     assert commit_id(str(tmp_path)) == sha
     monkeypatch.setenv("SHC_COMMIT", "abc1234")
     assert commit_id(str(tmp_path)) == "abc1234"
+
+
+def test_a_refused_or_killed_launch_keeps_the_runs_record(tmp_path, monkeypatch):
+    """A launch refused for an incompatible checkpoint leaves the run's config.json as the
+    last accepted launch wrote it; a chunk killed while writing a checkpoint still leaves
+    its line, so chunks.jsonl stays contiguous."""
+    from shc import train as train_lib
+    cfg = g1_configs.get_config("toy")
+    with cfg.unlocked():
+        cfg.train.num_envs, cfg.train.num_train_steps = 8, 2
+        cfg.train.export_policy = False
+    w = str(tmp_path / "run")
+    train_lib.train(copy.deepcopy(cfg), w, log=lambda m: None)
+    saved_cfg = open(os.path.join(w, "config.json"), "rb").read()
+    bad = copy.deepcopy(cfg)
+    bad.agent.network.gru_size = 8
+    with pytest.raises(CheckpointError, match=r"gru_size"):
+        train_lib.train(bad, w, log=lambda m: None)
+    assert open(os.path.join(w, "config.json"), "rb").read() == saved_cfg
+
+    class Killed(Exception):
+        pass
+
+    real_save = ckpt_lib.Checkpointer.save
+
+    def dying_save(self, step, *a, **k):
+        if step == 4:
+            raise Killed  # the process dies while the step-4 checkpoint is written
+        return real_save(self, step, *a, **k)
+
+    longer = copy.deepcopy(cfg)
+    longer.train.num_train_steps = 4
+    monkeypatch.setattr(ckpt_lib.Checkpointer, "save", dying_save)
+    with pytest.raises(Killed):
+        train_lib.train(copy.deepcopy(longer), w, log=lambda m: None)
+    monkeypatch.setattr(ckpt_lib.Checkpointer, "save", real_save)
+    assert os.path.exists(os.path.join(w, train_lib.CHUNK_PARTIAL))
+    lines = []
+    train_lib.train(copy.deepcopy(longer), w, log=lines.append)
+    assert "resumed from step 2" in lines
+    recs = [json.loads(x) for x in open(os.path.join(w, "chunks.jsonl"))]
+    assert [(r["start_step"], r["end_step"], r["killed"]) for r in recs] == [
+        (0, 2, False), (2, 2, True), (2, 4, False)]
+    assert "killed while writing the checkpoint of step 4" in recs[1]["note"]
 
 
 def test_close_killed_chunk_corrects_or_drops_a_stale_line(tmp_path):

@@ -66,8 +66,9 @@ POLICY_FILE = "policy.msgpack"
 POLICY_META = "policy.json"
 MANIFEST = "shc_files.json"
 
-# Config entries that must match between a checkpoint and the run restoring it.
-COMPAT_KEYS = ("agent.algo", "agent.network", "env.kind")
+# Config entries that must match between a checkpoint and the run restoring it (a run
+# changes variant by warm-starting a new run from it: ``train.init_from``).
+COMPAT_KEYS = ("variant", "agent.algo", "agent.network", "env.kind")
 # agent.network entries that may differ on resume: initialization, memory and
 # gradient-routing switches, and how the same parameters are computed (encoder
 # chunking, dtype, implementation and kernel knobs), none of which changes the
@@ -600,12 +601,25 @@ def export_policy(directory: str, params, normalizer, cfg, spec: Mapping,
     return _write_export(directory, blob, meta)
 
 
+NEXT_SUFFIX = ".next"  # the new pair's files, staged before they replace the old pair
+
+
 def _write_export(directory: str, blob: bytes, meta: dict) -> str:
-    """Write ``policy.msgpack`` and ``policy.json`` (``meta`` + the blob's CRC32) atomically."""
+    """Write ``policy.msgpack`` and ``policy.json`` (``meta`` + the blob's CRC32) so that
+    the folder always holds one readable export, the old or the new one.
+
+    Both files are first written in full beside the pair (``*.next``), then renamed over
+    it, the blob first. A process killed before the first rename leaves the old pair; one
+    killed between the two renames leaves the new blob beside the old ``policy.json`` and
+    the new one still staged as ``policy.json.next``, which :func:`_read_export` takes
+    when its checksum is the blob's (the next write replaces it)."""
     os.makedirs(directory, exist_ok=True)
     meta = dict(meta, crc32=zlib.crc32(blob) & 0xFFFFFFFF)
-    _atomic_write(os.path.join(directory, POLICY_FILE), blob)
-    _atomic_write(os.path.join(directory, POLICY_META), json.dumps(meta, indent=1).encode())
+    blob_path, meta_path = (os.path.join(directory, n) for n in (POLICY_FILE, POLICY_META))
+    _atomic_write(blob_path + NEXT_SUFFIX, blob)
+    _atomic_write(meta_path + NEXT_SUFFIX, json.dumps(meta, indent=1).encode())
+    os.replace(blob_path + NEXT_SUFFIX, blob_path)
+    os.replace(meta_path + NEXT_SUFFIX, meta_path)
     return directory
 
 
@@ -684,6 +698,15 @@ def _read_export(path: str) -> tuple[dict, bytes]:
             blob = f.read()
     except (OSError, ValueError) as e:
         raise CheckpointError(f"policy export {path} is corrupted or unreadable: {e}") from e
+    staged = os.path.join(path, POLICY_META + NEXT_SUFFIX)
+    if (zlib.crc32(blob) & 0xFFFFFFFF) != meta.get("crc32") and os.path.isfile(staged):
+        try:  # a write killed between its two renames (_write_export): the new pair
+            with open(staged) as f:
+                next_meta = json.load(f)
+        except (OSError, ValueError):
+            next_meta = {}
+        if (zlib.crc32(blob) & 0xFFFFFFFF) == next_meta.get("crc32"):
+            meta = next_meta
     if meta.get("format_version") not in EXPORT_READABLE:
         raise CheckpointError(f"policy export {path} has format_version "
                               f"{meta.get('format_version')}, expected one of "

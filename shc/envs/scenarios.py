@@ -281,8 +281,9 @@ def suspended(key, slot_kinds=obs_lib.DEFAULT_SLOTS) -> Layout:
     * Platform (one box slot): centre on the start-goal line at U(2.5, 3.5) m from the
       start, lateral offset U(-0.1, 0.1) m, yaw = path direction + U(-0.2, 0.2) rad;
       width across the path U(0.8, 1.5) m, depth along it U(0.6, 1.2) m, thickness
-      U(0.08, 0.2) m; **underside** at U(0.6, 1.15) m (below head height 1.25 m,
-      above the knees 0.55 m), so the top is at most 1.35 m. Nothing else in the
+      U(0.08, 0.2) m; **underside** at U(0.6, 1.15) m (below head height 1.25 m;
+      at its lowest about hip height: in the `knees_bent` pose the hip pitch joints are
+      at ~0.65 m, the knees at ~0.33 m), so the top is at most 1.35 m. Nothing else in the
       scene: it hangs in the air (no supports), so a 2D height map sees free
       floor, and the robot must walk *around* it (about 0.4-0.75 m beside the path
       plus the robot's half width); the floor on either side is free.
@@ -322,7 +323,9 @@ def narrow(key, slot_kinds=obs_lib.DEFAULT_SLOTS) -> Layout:
       0.2) m, height U(1.4, 2.0) m. Entrance wings: 2 boxes (same thickness and
       height) perpendicular to the axis at the entrance, each U(2.0, 3.0) m long,
       running outwards from the inner faces (their outer ends 2.5-3.7 m from the
-      axis), so the corridor is the way through.
+      axis). Known defect (RESULTS.md): the floor beyond the wings is free, so a
+      detour around the corridor (8.5-11.3 m against 6.2-7.9 m through it) fits the
+      time limit.
     * Goal: beyond the exit, U(1.0, 1.5) m past it along the axis, U(-0.2, 0.2) m off it.
     * Time limit: 25 s.
     """
