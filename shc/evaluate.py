@@ -117,15 +117,16 @@ def env_config_from_dict(env: dict | None) -> ml_collections.ConfigDict:
     return ml_collections.ConfigDict(_deep_update(base, env or {}))
 
 
-def find_config_json(checkpoint_dir: str) -> dict | None:
+def find_config_json(checkpoint_dir: str, read_checkpoints: bool = True) -> dict | None:
     """The full training config saved with a checkpoint: the one the checkpoint itself
-    holds (a policy export's ``policy.json``; the metadata of the latest step of an Orbax
-    checkpoint folder or of a workdir's ``checkpoints/``), else ``config.json`` in the
-    dir or up to two parents; None if there is none.
+    holds (a policy export's ``policy.json``; with ``read_checkpoints``, the metadata of
+    the latest step of an Orbax checkpoint folder or of a workdir's ``checkpoints/``),
+    else ``config.json`` in the dir or up to two parents; None if there is none.
 
     The checkpoint's own config comes first: a run folder's ``config.json`` is its last
     launch's, which an older checkpoint of the run or an export copied elsewhere need not
-    share."""
+    share. ``read_checkpoints=False`` where one process of several calls it (opening
+    Orbax's checkpoint manager is collective)."""
     from shc.agents import checkpoint as ckpt_lib  # lazy: orbax only for checkpoints
 
     d = os.path.abspath(checkpoint_dir)
@@ -133,7 +134,7 @@ def find_config_json(checkpoint_dir: str) -> dict | None:
         meta, _ = ckpt_lib._read_export(d)
         if isinstance(meta.get("config"), dict):
             return meta["config"]
-    else:
+    elif read_checkpoints:
         found = ckpt_lib._find_checkpoint_dir(d)
         if found is not None:
             meta = ckpt_lib.Checkpointer(found, max_to_keep=None, read_only=True).read_meta()

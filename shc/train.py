@@ -5,7 +5,7 @@
 
 * ``--config.env.kind``: ``"g1"`` (``shc.envs.nav.NavEnv``, imported lazily) or
   ``"toy"`` (``shc.envs.toy.ToyEnv``).
-* The workdir gets ``config.json`` (the config of the latest launch that started),
+* The workdir gets ``config.json`` (the latest accepted launch's config),
   ``checkpoints/<step>/`` (Orbax, the last ``train.keep_checkpoints``), ``tb/``
   (TensorBoard event files) and, at the end, ``policy/`` (inference export, see
   ``shc.agents.load_policy``).
@@ -220,14 +220,14 @@ class _StopFlag:
 
 def env_config_changes(source: str, env_cfg) -> list[str]:
     """``"key: saved -> now"`` for each env config leaf (dotted key) that differs between
-    the config saved with ``source`` (an export's or the latest checkpoint's own, else a
-    run folder's ``config.json``, as :func:`shc.evaluate.find_config_json` finds it) and
-    ``env_cfg``;
+    the config saved with ``source`` (a run folder's ``config.json`` or an export's
+    ``policy.json``, as :func:`shc.evaluate.find_config_json` finds it without opening
+    Orbax checkpoints: only process 0 calls this) and ``env_cfg``;
     ``[]`` if ``source`` has no saved config. A key only one side has shows ``(absent)``
     on the other (a config written before the key existed)."""
     from shc.evaluate import find_config_json
 
-    saved = find_config_json(source)
+    saved = find_config_json(source, read_checkpoints=False)
     if not saved or not isinstance(saved.get("env"), dict):
         return []
 
@@ -300,10 +300,9 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
     if not main_proc:
         log = lambda s: None  # noqa: E731 - process 0 reports for everyone
     workdir = os.path.abspath(workdir)
-    # what a resumed run's env config changes against its latest checkpoint (said below)
-    resume_changes = (env_config_changes(workdir, cfg.env) if main_proc and any(
-        os.path.exists(os.path.join(workdir, n)) for n in ("config.json", "checkpoints"))
-        else [])
+    # what a resumed run's env config changes against its previous launch (said below)
+    resume_changes = (env_config_changes(workdir, cfg.env) if main_proc and os.path.isfile(
+        os.path.join(workdir, "config.json")) else [])
     if main_proc:
         os.makedirs(workdir, exist_ok=True)
     parallel.sync("shc_train_workdir")
@@ -338,7 +337,7 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
         else:
             log(f"resumed from step {int(state.train_steps)}")
         state = _resumed_learning_rate(state, cfg, log)
-        _warn_env_changes(log, resume_changes, "the checkpoint resumed from")
+        _warn_env_changes(log, resume_changes, "this run's last launch")
     else:
         state = learner.init(key)
         log(f"initialized {cfg.get('variant', '')} run: {B} envs x {T} steps, "

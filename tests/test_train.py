@@ -349,7 +349,7 @@ def test_resume_takes_a_constant_learning_rate_from_the_config(tmp_path):
     lines = []
     s = train_lib.train(copy.deepcopy(cfg), str(tmp_path / "run"), log=lines.append)
     assert any(x.startswith("learning rate continues at") for x in lines), lines
-    assert ("warning: the env config differs from the checkpoint resumed from in 1 key(s): "
+    assert ("warning: the env config differs from this run's last launch in 1 key(s): "
             "goal_bonus: 2.0 -> 3.0") in lines, lines
 
 
