@@ -86,6 +86,26 @@ def test_clearance_check_detects_a_blocked_course():
     assert not scenarios.free_path_exists(lay.replace(obstacles=o), radius=0.4)
 
 
+def test_narrow_corridor_is_the_way_through():
+    """Plugging the corridor leaves no way to the goal within 10 m of the start-goal box
+    on either side (the wings reach 11.5 m or more from the axis), for every one of 8
+    trial layouts; open, the way through the corridor is there."""
+    lays = scenarios.make_layouts("narrow", scenarios.trial_keys("narrow", 0, 8))
+    for i in range(8):
+        lay = _one(lays, i)
+        o = lay.obstacles
+        walls = np.asarray(o.pos[:2, :2])
+        width = np.linalg.norm(walls[0] - walls[1]) - 2 * float(o.size[0, 1])
+        mid = walls.mean(0)
+        k = int(np.flatnonzero(np.asarray(o.kind) == obs_lib.BOX)[4])  # a free box slot
+        plug = o.replace(pos=o.pos.at[k].set(jnp.array([mid[0], mid[1], 0.8])),
+                         size=o.size.at[k].set(jnp.array([0.1, width / 2 + 0.05, 0.8])),
+                         yaw=o.yaw.at[k].set(o.yaw[0]), active=o.active.at[k].set(True))
+        kw = dict(radius=0.4, resolution=0.1, margin_x=2.0, margin_y=10.0)
+        assert scenarios.free_path_exists(lay, **kw), i
+        assert not scenarios.free_path_exists(lay.replace(obstacles=plug), **kw), i
+
+
 def test_layout_feasibility_counts_blocked_layouts():
     """bench.layout_feasibility's shares against layouts whose answer is known: a narrow
     course as generated (passable for a 0.4 m disc, as the test above asserts) and the
@@ -207,6 +227,14 @@ def test_scenario_dimensions(layouts):
     assert np.all((np.abs(axis_y) > 0.3 - 0.21) & (np.abs(axis_y) < 0.8 + 0.21))
     assert np.any(axis_y > 0) and np.any(axis_y < 0)
     assert np.all(layouts["narrow"].goal[:, 0] > (walls[:, 0, 0] + o.size[:, 0, 0]))
+    # Entrance wings (box slots 2, 3): their outer ends 11.5-12.7 m from the axis, so
+    # that a way around the corridor is longer than the time limit allows.
+    wing_c, wing_half = o.pos[:, 2:4, :2], o.size[:, 2:4, 1]
+    axis_c = walls.mean(1)
+    d_axis = np.abs(np.einsum("nkd,nd->nk", wing_c - axis_c[:, None], np.stack(
+        [-np.sin(o.yaw[:, 0]), np.cos(o.yaw[:, 0])], -1)))
+    outer = d_axis + wing_half
+    assert np.all((outer > 11.5 - 1e-3) & (outer < 12.7 + 1e-3)), outer.min()
 
     # Cluttered: dense, mixed static pillars.
     o = layouts["cluttered"].obstacles

@@ -321,11 +321,12 @@ def narrow(key, slot_kinds=obs_lib.DEFAULT_SLOTS) -> Layout:
       laterally** from the start by U(0.3, 0.8) m (random side) and turned by
       U(-0.1, 0.1) rad. Walls: 2 boxes as long as the corridor, thickness U(0.1,
       0.2) m, height U(1.4, 2.0) m. Entrance wings: 2 boxes (same thickness and
-      height) perpendicular to the axis at the entrance, each U(2.0, 3.0) m long,
-      running outwards from the inner faces (their outer ends 2.5-3.7 m from the
-      axis). Known defect (RESULTS.md): the floor beyond the wings is free, so a
-      detour around the corridor (8.5-11.3 m against 6.2-7.9 m through it) fits the
-      time limit.
+      height) perpendicular to the axis at the entrance, each U(11.0, 12.0) m long,
+      running outwards from the inner faces (their outer ends 11.5-12.7 m from the
+      axis), so the corridor is the way through: a way around a wing is over 25 m
+      long (25.9-28.9 m on the first 40 trial layouts, against 6.0-7.9 m through the
+      corridor), more than the time limit allows at 1 m/s. (Until 2026-12-18 the
+      wings were U(2.0, 3.0) m and a detour of 8.5-11.3 m fitted the limit.)
     * Goal: beyond the exit, U(1.0, 1.5) m past it along the axis, U(-0.2, 0.2) m off it.
     * Time limit: 25 s.
     """
@@ -338,7 +339,7 @@ def narrow(key, slot_kinds=obs_lib.DEFAULT_SLOTS) -> Layout:
     angle = dr.u(-0.1, 0.1)
     t = dr.u(0.05, 0.1)  # half thickness
     hz = dr.u(0.7, 1.0)  # half height
-    wing = jnp.stack([dr.u(2.0, 3.0), dr.u(2.0, 3.0)])
+    wing = jnp.stack([dr.u(11.0, 12.0), dr.u(11.0, 12.0)])
     origin = jnp.array([x0, offset])
     rot = _rot(angle)
     # Corridor frame: x along the axis from the entrance, y across it.
