@@ -127,19 +127,12 @@ def find_config_json(checkpoint_dir: str, read_checkpoints: bool = True) -> dict
     launch's, which an older checkpoint of the run or an export copied elsewhere need not
     share. ``read_checkpoints=False`` where one process of several calls it (opening
     Orbax's checkpoint manager is collective)."""
-    from shc.agents import checkpoint as ckpt_lib  # lazy: orbax only for checkpoints
+    from shc.agents.checkpoint import saved_config  # lazy: only checkpoints need it
 
     d = os.path.abspath(checkpoint_dir)
-    if ckpt_lib.is_export(d):
-        meta, _ = ckpt_lib._read_export(d)
-        if isinstance(meta.get("config"), dict):
-            return meta["config"]
-    elif read_checkpoints:
-        found = ckpt_lib._find_checkpoint_dir(d)
-        if found is not None:
-            meta = ckpt_lib.Checkpointer(found, max_to_keep=None, read_only=True).read_meta()
-            if isinstance(meta.get("config"), dict):
-                return meta["config"]
+    own = saved_config(d, read_checkpoints=read_checkpoints)
+    if own is not None:
+        return own
     for cand in (d, os.path.dirname(d), os.path.dirname(os.path.dirname(d))):
         p = os.path.join(cand, "config.json")
         if os.path.isfile(p):
@@ -453,20 +446,25 @@ def scripted_policies(which: str = "scripted") -> list[Policy]:
 def checkpoint_policy(spec: str) -> Policy:
     """``[NAME=]DIR`` -> a Policy via ``shc.agents.load_policy`` (imported lazily). A
     ``spec`` that is an existing path, or whose part before the first ``=`` holds a
-    ``/``, is all ``DIR`` (a folder name may hold ``=``)."""
+    ``/``, is all ``DIR`` (a folder name may hold ``=``). An unreadable checkpoint or a
+    policy of another env raises :class:`ArgumentError` saying why."""
     name, sep, path = spec.partition("=")
     if not sep or "/" in name or os.path.exists(spec):  # a path, maybe holding "="
         name, path = "", spec
     if not name:
         name = os.path.basename(os.path.normpath(path)) or path
     try:
-        from shc.agents import load_policy
+        from shc.agents import CheckpointError, load_policy
     except ImportError as e:
         raise RuntimeError(f"--checkpoint needs shc.agents.load_policy, which is not "
                            f"importable ({e}); --policy scripted works without it") from e
-    policy_fn, params, init_carry = load_policy(path)
+    try:
+        policy_fn, params, init_carry = load_policy(path)
+        env_cfg = load_env_config(path)
+    except (CheckpointError, ValueError) as e:  # unreadable, or not a G1 policy
+        raise ArgumentError(f"--checkpoint: {e}") from e
     return Policy(name=name, kind="mjx", policy_fn=policy_fn, params=params,
-                  init_carry=init_carry, env_cfg=load_env_config(path), source=path)
+                  init_carry=init_carry, env_cfg=env_cfg, source=path)
 
 
 # ---------------------------------------------------------------------------- batch
@@ -904,26 +902,13 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _checkpoint_error() -> type:
-    """``shc.agents.checkpoint.CheckpointError`` (ValueError where that does not import:
-    :func:`checkpoint_policy` then says why)."""
-    try:
-        from shc.agents.checkpoint import CheckpointError
-    except ImportError:
-        return ValueError
-    return CheckpointError
-
-
 def main(argv: Sequence[str] | None = None) -> dict:
     args = build_parser().parse_args(argv)
-    try:
+    try:  # unknown scenarios; unreadable or non-G1 checkpoints (ArgumentError)
         scenarios = parse_scenarios(args.scenarios)
+        policies = [checkpoint_policy(c) for c in args.checkpoint]
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
-    try:
-        policies = [checkpoint_policy(c) for c in args.checkpoint]
-    except (ValueError, _checkpoint_error()) as e:
-        raise SystemExit(f"error: --checkpoint: {e}") from None
     for w in args.policy:
         policies += [p for p in scripted_policies(w) if p.name not in {q.name for q in policies}]
     if not policies:

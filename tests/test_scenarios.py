@@ -73,15 +73,20 @@ def test_layouts_are_always_passable(layouts):
         assert not bad, f"{n}: no free path in trials {bad}"
 
 
+def _with_box(o, k, centre, half, yaw=0.0):
+    """``o`` with slot ``k`` an active box at ``centre`` [3] of half sizes ``half`` [3]."""
+    return o.replace(pos=o.pos.at[k].set(jnp.asarray(centre, jnp.float32)),
+                     size=o.size.at[k].set(jnp.asarray(half, jnp.float32)),
+                     yaw=o.yaw.at[k].set(yaw), active=o.active.at[k].set(True))
+
+
 def test_clearance_check_detects_a_blocked_course():
     lay = scenarios.make_layout("narrow", jax.random.PRNGKey(3))
     o = lay.obstacles
     # A wall across the corridor's exit blocks the only way through.
     i = int(np.flatnonzero(np.asarray(o.kind) == obs_lib.BOX)[4])
     g = np.asarray(lay.goal)
-    o = o.replace(pos=o.pos.at[i].set(jnp.array([g[0] - 0.8, g[1], 0.8])),
-                  size=o.size.at[i].set(jnp.array([0.1, 6.0, 0.8])), yaw=o.yaw.at[i].set(0.0),
-                  active=o.active.at[i].set(True))
+    o = _with_box(o, i, [g[0] - 0.8, g[1], 0.8], [0.1, 6.0, 0.8])
     assert scenarios.free_path_exists(lay, radius=0.4)
     assert not scenarios.free_path_exists(lay.replace(obstacles=o), radius=0.4)
 
@@ -98,9 +103,7 @@ def test_narrow_corridor_is_the_way_through():
         width = np.linalg.norm(walls[0] - walls[1]) - 2 * float(o.size[0, 1])
         mid = walls.mean(0)
         k = int(np.flatnonzero(np.asarray(o.kind) == obs_lib.BOX)[4])  # a free box slot
-        plug = o.replace(pos=o.pos.at[k].set(jnp.array([mid[0], mid[1], 0.8])),
-                         size=o.size.at[k].set(jnp.array([0.1, width / 2 + 0.05, 0.8])),
-                         yaw=o.yaw.at[k].set(o.yaw[0]), active=o.active.at[k].set(True))
+        plug = _with_box(o, k, [mid[0], mid[1], 0.8], [0.1, width / 2 + 0.05, 0.8], o.yaw[0])
         kw = dict(radius=0.4, resolution=0.1, margin_x=2.0, margin_y=10.0)
         assert scenarios.free_path_exists(lay, **kw), i
         assert not scenarios.free_path_exists(lay.replace(obstacles=plug), **kw), i

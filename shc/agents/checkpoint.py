@@ -684,6 +684,21 @@ def _find_checkpoint_dir(path: str) -> str | None:
     return None
 
 
+def saved_config(path: str, read_checkpoints: bool = True) -> dict | None:
+    """The config a checkpoint holds itself: a policy export's (``policy.json``) or, with
+    ``read_checkpoints``, the latest step's of an Orbax checkpoint folder or of a
+    workdir's ``checkpoints/`` (opening Orbax's manager is collective: pass False where
+    one process of several calls it); None if ``path`` holds neither."""
+    path = os.fspath(path)
+    if is_export(path):
+        meta, _ = _read_export(path)
+    elif read_checkpoints and (found := _find_checkpoint_dir(path)) is not None:
+        meta = Checkpointer(found, max_to_keep=None, read_only=True).read_meta()
+    else:
+        return None
+    return meta["config"] if isinstance(meta.get("config"), dict) else None
+
+
 def is_export(path: str) -> bool:
     """Whether ``path`` is a policy export folder (holds ``policy.msgpack``)."""
     return os.path.exists(os.path.join(os.fspath(path), POLICY_FILE))
@@ -698,20 +713,21 @@ def _read_export(path: str) -> tuple[dict, bytes]:
             blob = f.read()
     except (OSError, ValueError) as e:
         raise CheckpointError(f"policy export {path} is corrupted or unreadable: {e}") from e
+    crc = zlib.crc32(blob) & 0xFFFFFFFF
     staged = os.path.join(path, POLICY_META + NEXT_SUFFIX)
-    if (zlib.crc32(blob) & 0xFFFFFFFF) != meta.get("crc32") and os.path.isfile(staged):
+    if crc != meta.get("crc32") and os.path.isfile(staged):
         try:  # a write killed between its two renames (_write_export): the new pair
             with open(staged) as f:
                 next_meta = json.load(f)
         except (OSError, ValueError):
             next_meta = {}
-        if (zlib.crc32(blob) & 0xFFFFFFFF) == next_meta.get("crc32"):
+        if crc == next_meta.get("crc32"):
             meta = next_meta
     if meta.get("format_version") not in EXPORT_READABLE:
         raise CheckpointError(f"policy export {path} has format_version "
                               f"{meta.get('format_version')}, expected one of "
                               f"{EXPORT_READABLE}")
-    if (zlib.crc32(blob) & 0xFFFFFFFF) != meta.get("crc32"):
+    if crc != meta.get("crc32"):
         raise CheckpointError(f"policy export {path} is corrupted: checksum mismatch")
     return meta, blob
 

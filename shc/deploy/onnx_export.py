@@ -240,12 +240,10 @@ def _read_checkpoint(checkpoint_dir: str, step: int | None):
         raise ExportError(f"--checkpoint must be a directory (a policy export, an Orbax "
                           f"checkpoint folder or a training workdir); {path!r} is a file")
     if os.path.exists(os.path.join(path, ckpt_lib.POLICY_FILE)):
-        try:
-            with open(os.path.join(path, ckpt_lib.POLICY_META)) as f:
-                meta = json.load(f)
-        except (OSError, ValueError) as e:
-            raise ExportError(f"policy export {path} has no readable "
-                              f"{ckpt_lib.POLICY_META}: {e}") from e
+        try:  # the meta load_policy reads too (checked, a half-written re-export resolved)
+            meta, _ = ckpt_lib._read_export(path)  # noqa: SLF001
+        except ckpt_lib.CheckpointError as e:
+            raise ExportError(str(e)) from e
     else:
         cdir = ckpt_lib._find_checkpoint_dir(path)  # noqa: SLF001
         if cdir is None:
