@@ -263,6 +263,50 @@ def test_walking_at_a_wall_is_penalized_before_the_distance_is_violated():
     assert float(rewards.cost_cbf(q, SETTINGS)) == pytest.approx(0.25, abs=1e-5)
 
 
+# The paper's reward table (weights as printed; the approach terms are penalties: the
+# table's ``-max(0, .)`` with weight -1.0 would reward approaching, see rewards.py).
+PAPER_WEIGHTS = dict(
+    tracking_lin_vel=2.0, tracking_ang_vel=0.5, lin_vel_z=-3e-4, link_collision=-0.02,
+    torques=-1e-6, dof_vel=-1e-6, dof_acc=-2.5e-7, action_rate=-5e-3,
+    action_smoothness=-1e-5, proxemic_comfort=1.5, approach_velocity=-1.0,
+    approach_acceleration=-1.0, tangential_avoidance=1.0)
+
+
+def test_default_weights_are_the_papers_and_approaching_costs_reward():
+    scales = rewards.default_scales()
+    for name, w in PAPER_WEIGHTS.items():
+        assert scales[name] == w, name
+    assert set(rewards.TASK + rewards.AUXILIARY + rewards.COMFORT) == set(PAPER_WEIGHTS)
+    # With the default weights (no clip), walking at a wall 1.1 m away earns less than
+    # walking along it at the same speed, and accelerating at it less still.
+    p = rewards.RewardSettings(only_positive=False)
+    comfort = {n: scales[n] for n in rewards.COMFORT}
+    eta = jnp.array([-1.0, 0.0, 0.0])  # the wall is at +x
+    def reward(v, a):
+        q = _quantities(d_obs=1.1, d_human=1e3, eta=eta, base_vel_world=jnp.asarray(v),
+                        base_acc_world=jnp.asarray(a))
+        return float(rewards.compute(q, p, comfort, ())[0])
+    along = reward([0.0, 1.0, 0.0], [0.0, 0.0, 0.0])
+    at = reward([1.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+    at_accelerating = reward([1.0, 0.0, 0.0], [0.5, 0.0, 0.0])
+    # along: tangential 1; at: tangential 0, approach velocity 1 -> 0.02 * (1 - 0 - 1 + ...)
+    assert along == pytest.approx(0.02 * 1.0)
+    assert at == pytest.approx(0.02 * -1.0)
+    assert at_accelerating == pytest.approx(0.02 * -1.5)
+    # Walking away from it is not penalized.
+    assert reward([-1.0, 0.0, 0.0], [-0.5, 0.0, 0.0]) == pytest.approx(0.02 * 1.0)
+
+
+def test_proxemic_comfort_is_not_gated_by_the_comfort_range():
+    """The paper's Gaussian around d_social = 1.2 m falls off on its own beyond it."""
+    eta, v = jnp.array([-1.0, 0.0, 0.0]), jnp.array([1.0, 0.0, 0.0])
+    q = _quantities(d_human=2.0, d_obs=2.0, eta=eta, base_vel_world=v)
+    assert SETTINGS.comfort_range < 2.0
+    assert float(rewards.proxemic_comfort(q, SETTINGS)) == pytest.approx(
+        np.exp(-SETTINGS.alpha_p * (2.0 - SETTINGS.d_social) ** 2))
+    assert float(rewards.approach_velocity(q, SETTINGS)) == 0.0  # gated
+
+
 def test_moving_obstacle_uses_relative_velocity_for_the_cbf():
     # A person walking at the standing robot at 1 m/s from 1.1 m: CBF cost, no approach
     # penalty (the robot itself does not move).

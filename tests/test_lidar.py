@@ -628,10 +628,22 @@ def test_scan_jit_vmap_over_envs(scenes, jit_scan):
     pi, mi = jit_scan(p_i, keys[i], gs[i], pos[i], mat[i], dirs[i])
     np.testing.assert_array_equal(np.asarray(mask[i]), np.asarray(mi))
     np.testing.assert_allclose(np.asarray(pts[i]), np.asarray(pi), atol=1e-5)
-  # batch helper with shared params / dirs, occluders and static types
-  occ = jax.tree.map(lambda x: jnp.stack([x] * e), lidar.Geoms.create(
-      type=[geoms_lib.CAPSULE], pos=[[0, 0, 0.5]], size=[[0.05, 0.3, 0]]))
+  # batch helper with shared params / dirs and per-env occluders (a post 0.4 m in front of
+  # each sensor) and static types: each env equals its own scan, and the post hides rays.
+  occ = jax.tree.map(lambda *x: jnp.stack(x), *[lidar.Geoms.create(
+      type=[geoms_lib.CAPSULE], pos=[np.asarray(pos[i]) + [0.4, 0.0, 0.0]],
+      size=[[0.1, 0.5, 0]]) for i in range(e)])
   types = tuple(int(t) for t in np.asarray(gs[0].type)) + (geoms_lib.CAPSULE,)
-  p2, m2 = jax.jit(lambda k, g, o: lidar.scan_batch(lidar.SensorParams(), k, g, pos, mat, dirs[0],
+  shared = lidar.SensorParams()
+  p2, m2 = jax.jit(lambda k, g, o: lidar.scan_batch(shared, k, g, pos, mat, dirs[0],
                                                    occluders=o, static_types=types))(keys, batch, occ)
-  assert p2.shape == (e, 200, 3) and bool(m2.any())
+  assert p2.shape == (e, 200, 3)
+  for i in range(e):
+    g_i, o_i = jax.tree.map(lambda x: x[i], batch), jax.tree.map(lambda x: x[i], occ)
+    pi, mi = jit_scan(shared, keys[i], g_i, pos[i], mat[i], dirs[0], occluders=o_i,
+                      static_types=types)
+    np.testing.assert_array_equal(np.asarray(m2[i]), np.asarray(mi))
+    np.testing.assert_allclose(np.asarray(p2[i]), np.asarray(pi), atol=1e-5)
+    _, m_open = jit_scan(shared, keys[i], g_i, pos[i], mat[i], dirs[0])
+    hidden = np.asarray(m_open) & ~np.asarray(m2[i])
+    assert hidden.sum() > 0 and not (np.asarray(m2[i]) & ~np.asarray(m_open)).any()

@@ -36,9 +36,11 @@ the fall penalty (H100 run of 28M env steps: per-step reward -0.09 at the start,
 all episodes ending in falls after 0.4-0.9 s, the trained policy falling sooner than
 zero actions do).
 
-The comfort terms act within ``comfort_range`` of the nearest obstacle (an
-addition: the paper does not say how far they reach; ungated, the approach
-penalty would fight velocity tracking towards any obstacle in the arena).
+The approach and tangential-avoidance terms act within ``comfort_range`` of the
+nearest obstacle (an addition: the paper does not say how far they reach; ungated, the
+approach penalty would fight velocity tracking towards any obstacle in the arena).
+Proxemic comfort is not gated: the paper's Gaussian around ``d_social`` falls off by
+itself (it is 0 only when no person is in the scene).
 
 Costs (a vector; names in ``COST_NAMES``):
 
