@@ -1,6 +1,6 @@
 """Export a trained policy as ONNX for deployment / sim2sim.
 
-    python -m shc.export --checkpoint DIR --out policy.onnx [--step N] [--no-verify]
+    python -m shc.export --checkpoint DIR --out policy.onnx [--step N] [--no-verify] [--no-robot]
 
 ``DIR`` is a policy export (``<workdir>/policy``), an Orbax checkpoint folder or a
 training workdir. Writes ``policy.onnx`` (the actor with the observation

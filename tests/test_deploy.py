@@ -28,7 +28,7 @@ def _g1_spec(n_rays=N_RAYS):
 
 
 def _write_export(directory, spec, action_size, net, env_cfg, cost_names, *, seed=0,
-                  out_gain=1.0, random_norm=True):
+                  out_gain=1.0, random_norm=True, step=None):
     """An inference export (shc.agents.checkpoint.export_policy) of untrained networks.
 
     ``out_gain`` scales the actor's output layer (its init is 0.01-scaled) so that the
@@ -48,7 +48,7 @@ def _write_export(directory, spec, action_size, net, env_cfg, cost_names, *, see
     cfg = {"env": env_cfg, "agent": {"network": net, "obs_clip": 5.0}}
     sp = {"observation_spec": {k: [list(s), str(jnp.dtype(d))] for k, (s, d) in spec.items()},
           "action_size": int(action_size), "cost_names": list(cost_names)}
-    return ckpt_lib.export_policy(str(directory), params, norm, cfg, sp)
+    return ckpt_lib.export_policy(str(directory), params, norm, cfg, sp, step=step)
 
 
 G1_ENV = {"kind": "g1", "ctrl_dt": 0.02, "sim_dt": 0.004, "action_scale": 0.5,
@@ -60,7 +60,8 @@ G1_ENV = {"kind": "g1", "ctrl_dt": 0.02, "sim_dt": 0.004, "action_scale": 0.5,
 def g1_export(tmp_path_factory):
     d = tmp_path_factory.mktemp("g1")
     ckpt = _write_export(d / "export", _g1_spec(), 29, G1_NET, G1_ENV,
-                         ("cbf", "distance", "joint_limit", "self_collision"), out_gain=100.0)
+                         ("cbf", "distance", "joint_limit", "self_collision"), out_gain=100.0,
+                         step=7)
     onnx_path, _ = onnx_export.export_onnx(ckpt, str(d / "policy.onnx"))
     return ckpt, onnx_path
 
@@ -183,6 +184,59 @@ def test_export_bad_checkpoint(tmp_path, capsys):
         onnx_export.export_onnx(str(tmp_path), str(tmp_path / "p.onnx"))
 
 
+def test_export_step_and_robot_description_errors(g1_export, tmp_path, capsys, monkeypatch):
+    from shc import export
+    from shc.envs import robot
+
+    ckpt, onnx_path = g1_export
+    assert json.load(open(os.path.join(ckpt, ckpt_lib.POLICY_META)))["step"] == 7
+    assert json.load(open(meta_path(onnx_path)))["step"] == 7
+    assert export.main(["--checkpoint", ckpt, "--out", str(tmp_path / "7.onnx"),
+                        "--step", "7", "--no-verify"]) == 0
+    # A policy export holds one step: another --step is an error, not ignored.
+    assert export.main(["--checkpoint", ckpt, "--out", str(tmp_path / "s.onnx"),
+                        "--step", "999", "--no-verify"]) == 2
+    assert "policy export of step" in capsys.readouterr().err
+    assert not (tmp_path / "s.onnx").exists()
+    # No robot model: an error naming the way out, not a JSON without the default pose.
+    def broken(**kw):
+        raise FileNotFoundError("no Menagerie here")
+    monkeypatch.setattr(robot, "compile_scene", broken)
+    assert export.main(["--checkpoint", ckpt, "--out", str(tmp_path / "r.onnx"),
+                        "--no-verify"]) == 2
+    assert "robot model is unavailable" in capsys.readouterr().err
+    assert export.main(["--checkpoint", ckpt, "--out", str(tmp_path / "r.onnx"),
+                        "--no-verify", "--no-robot"]) == 0
+    assert "robot" not in json.load(open(meta_path(str(tmp_path / "r.onnx"))))
+
+
+def test_a_description_that_disagrees_with_the_model_is_refused(g1_export, tmp_path):
+    """A stale .json beside a re-exported model (a kill between the two renames)."""
+    import shutil
+
+    _, onnx_path = g1_export
+    model = str(tmp_path / "p.onnx")
+    shutil.copy(onnx_path, model)
+    meta = json.load(open(meta_path(onnx_path)))
+    stale = json.loads(json.dumps(meta))
+    stale["control"]["action_scale"] = 0.25
+    with open(meta_path(model), "w") as f:
+        json.dump(stale, f)
+    with pytest.raises(PolicyInputError, match="does not match the metadata embedded"):
+        OnnxPolicy(model)
+    with open(meta_path(model), "w") as f:
+        f.write("{not json")
+    with pytest.raises(PolicyInputError, match="not valid JSON"):
+        OnnxPolicy(model)
+    os.remove(meta_path(model))  # the model's own description is used
+    assert OnnxPolicy(model).meta["control"]["action_scale"] == 0.5
+    shutil.copy(meta_path(onnx_path), meta_path(model))
+    assert OnnxPolicy(model).meta == meta
+    # The export leaves no temporary files behind.
+    assert sorted(os.listdir(os.path.dirname(onnx_path))) == sorted(
+        n for n in os.listdir(os.path.dirname(onnx_path)) if ".tmp" not in n)
+
+
 def test_wrong_observation_size_is_rejected(g1_export):
     _, onnx_path = g1_export
     pol = OnnxPolicy(onnx_path)
@@ -286,6 +340,58 @@ def test_runner_detects_obstacle_contact(runner):
     assert r.metrics()["collision"]
 
 
+def test_runner_detects_a_physics_blow_up(runner, tmp_path, monkeypatch):
+    """C MuJoCo resets a NaN state to the zero pose (finite again): still a divergence."""
+    monkeypatch.chdir(tmp_path)  # MuJoCo's warning writes MUJOCO_LOG.TXT in the cwd
+    r = runner
+    r.reset()
+    r.data.qvel[0] = np.nan
+    out = r.step()
+    assert out["diverged"] and out["done"]
+    assert r.metrics()["diverged"]
+    r.reset()
+    assert not r.step()["diverged"]
+
+
+def test_runner_checks_contacts_of_the_state_a_step_ends_in(runner):
+    """mj_step's contacts are those before its integration: the final state is checked too."""
+    import mujoco
+    r = runner
+    lay = r.layout
+    o = lay["obstacles"]
+    i = int(np.argmax(o["active"]))
+    og = r.scene.obstacle_geoms[i]
+
+    def gap(d):
+        return min(mujoco.mj_geomDistance(r.model, d, int(g), int(og), 1.0, None)
+                   for g in r.scene.robot_geoms)
+
+    def start(x, v):
+        r.layout = dict(lay, start=np.array([x, o["pos"][i, 1], 0.0]))
+        r.reset()
+        r.data.qvel[0] = v
+        mujoco.mj_forward(r.model, r.data)
+
+    try:
+        x = o["pos"][i, 0] - o["size"][i, 0] - 0.25  # in front of the platform, facing it
+        for _ in range(12):  # to a 4 mm gap
+            start(x, 0.0)
+            g = gap(r.data)
+            if abs(g - 0.004) < 5e-4:
+                break
+            x += g - 0.004
+        ended_inside = 0
+        for v in np.linspace(0.05, 0.6, 12):  # walk the gap shut within one step
+            start(x, v)
+            out = r.step()
+            if gap(r.data) < 0.0:
+                ended_inside += 1
+                assert out["collision"], v
+        assert ended_inside > 0
+    finally:
+        r.layout = lay
+
+
 def test_numpy_task_twins_match_jax():
     from shc.deploy import mujoco_runner as mr
     from shc.envs import commands, geometry, scenarios
@@ -327,6 +433,15 @@ def test_runner_bad_inputs(g1_untrained, tmp_path, capsys, monkeypatch):
         assert mr.main(["--policy", g1_untrained, "--scenario", "suspended",
                         "--video", str(tmp_path / "v.mp4")]) == 2
         assert "mediapy" in capsys.readouterr().err
+    # A --json into a missing folder fails before the episode runs.
+    assert mr.main(["--policy", g1_untrained, "--scenario", "suspended", "--seconds", "0.04",
+                    "--json", str(tmp_path / "no" / "r.json")]) == 2
+    err = capsys.readouterr()
+    assert "does not exist" in err.err and '"steps"' not in err.out
+    assert mr.main(["--policy", g1_untrained, "--scenario", "suspended", "--seconds", "0.04",
+                    "--json", str(tmp_path / "r.json")]) == 0
+    assert json.load(open(tmp_path / "r.json"))["steps"] == 2
+    assert not [n for n in os.listdir(tmp_path) if ".tmp" in n]
 
 
 def test_runner_flat_gait_check(g1_untrained):

@@ -60,6 +60,10 @@ SETTLE_S = 1.0  # as shc.evaluate.JOYSTICK_SETTLE_S: the first second is left ou
 FAR = 1.0e3
 DEFAULT_GOAL_SPEED = 0.8  # m/s, as shc.evaluate
 BOX, CAPSULE, CYLINDER, SPHERE = 0, 1, 2, 3  # shc.envs.obstacles kinds
+# The warnings C MuJoCo raises (and then resets the state) on a NaN / huge state.
+_BAD_STATE_WARNINGS = tuple(int(w) for w in (
+    mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+    mujoco.mjtWarning.mjWARN_BADQACC))
 
 
 # ----------------------------------------------------------------------------- numpy task
@@ -369,14 +373,26 @@ class MujocoRunner:
         o["pos"] = o["pos"] + np.where(o["active"][:, None], o["vel"] * self.ctrl_dt, 0.0)
         self._set_mocap()
         d.ctrl[:] = self.default_act + self.action_scale * action
-        collision = False
+        collision, blown_up = False, False
         for _ in range(self.n_sub):
+            before = [d.warning[w].number for w in _BAD_STATE_WARNINGS]
             mujoco.mj_step(m, d)
+            # C MuJoCo resets the state to the model's zero pose when it finds a NaN /
+            # huge value, so the state after the step is finite again: its warning
+            # counters are what tell of the blow-up.
+            if any(d.warning[w].number > b for w, b in zip(_BAD_STATE_WARNINGS, before)):
+                blown_up = True
+                break
             collision |= self._obstacle_contact()
-        finite = bool(np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))
-                      and np.max(np.abs(d.qvel)) < 1e3)
+        finite = bool(not blown_up and np.all(np.isfinite(d.qpos))
+                      and np.all(np.isfinite(d.qvel)) and np.max(np.abs(d.qvel)) < 1e3)
         if finite:
-            mujoco.mj_kinematics(m, d)  # sensor / site poses at the new state
+            # Poses and contacts of the new state: sensor / site poses for the
+            # observation, and the contacts after the last substep (mj_step's contacts
+            # are those of the state before its integration; the env checks the state
+            # it ends in).
+            mujoco.mj_fwdPosition(m, d)
+            collision |= self._obstacle_contact()
         self.t += 1
         qpos = d.qpos
         pos_xy = qpos[:2].copy()
@@ -576,6 +592,10 @@ def main(argv=None) -> int:
                 import mediapy  # noqa: F401
             except ModuleNotFoundError:
                 raise RuntimeError("--video needs the 'mediapy' package (pip install mediapy)")
+        if args.json:  # fail before the episode, not after it
+            parent = os.path.dirname(os.path.abspath(args.json))
+            if not os.path.isdir(parent):
+                raise FileNotFoundError(f"--json {args.json}: folder {parent} does not exist")
         if args.viewer and not _has_display():
             raise RuntimeError("--viewer needs a display (DISPLAY / WAYLAND_DISPLAY is not "
                                "set); use --video out.mp4 to render offscreen instead")
@@ -598,8 +618,16 @@ def main(argv=None) -> int:
     text = json.dumps(res, indent=1)
     print(text)
     if args.json:
-        with open(args.json, "w") as f:
-            f.write(text)
+        tmp = f"{args.json}.tmp.{os.getpid()}"
+        try:
+            with open(tmp, "w") as f:
+                f.write(text)
+            os.replace(tmp, args.json)
+        except OSError as e:
+            print(f"error: cannot write --json {args.json}: {e}", file=sys.stderr)
+            if os.path.exists(tmp):
+                os.remove(tmp)
+            return 2
     return 0
 
 

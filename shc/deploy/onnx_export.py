@@ -244,13 +244,19 @@ def _read_checkpoint(checkpoint_dir: str, step: int | None):
             meta, _ = ckpt_lib._read_export(path)  # noqa: SLF001
         except ckpt_lib.CheckpointError as e:
             raise ExportError(str(e)) from e
+        if step is not None and step != meta.get("step"):
+            raise ExportError(f"--step {step}: {path} is a policy export of step "
+                              f"{meta.get('step')} (it holds that step only; --step selects "
+                              "among Orbax checkpoints)")
     else:
         cdir = ckpt_lib._find_checkpoint_dir(path)  # noqa: SLF001
         if cdir is None:
             raise ExportError(f"{path} holds neither a policy export "
                               f"({ckpt_lib.POLICY_FILE}) nor Orbax checkpoints "
                               "(numbered step folders, or checkpoints/ in a workdir)")
-        meta = ckpt_lib.Checkpointer(cdir, max_to_keep=None).read_meta(step)
+        ckpt = ckpt_lib.Checkpointer(cdir, max_to_keep=None)
+        meta = dict(ckpt.read_meta(step))
+        meta.setdefault("step", ckpt._resolve(step))  # noqa: SLF001
     _, params, _ = ckpt_lib.load_policy(path, step)  # checks CRCs / shapes
     networks, _, obs_clip = ckpt_lib._networks_from_meta(meta)  # noqa: SLF001
     return meta, networks, params, obs_clip
@@ -292,8 +298,10 @@ def _robot_description(env_cfg: Mapping) -> dict | None:
         kinds = {v: k for k, v in obs_lib.KIND_NAMES.items()}
         slots = tuple(kinds[s] for s in env_cfg.get("slots", [])) or obs_lib.DEFAULT_SLOTS
         m, info = robot.compile_scene(strip_meshes=True, contacts="feet", slot_kinds=slots)
-    except Exception as e:  # noqa: BLE001 - the description is still useful without it
-        return {"error": f"robot model unavailable at export time: {e}"}
+    except Exception as e:  # noqa: BLE001 - any failure to compile the scene
+        raise ExportError(f"the robot model is unavailable at export time ({type(e).__name__}: "
+                          f"{e}); the description needs its default pose, joint order and PD "
+                          "gains (set MENAGERIE_ROOT, or export with --no-robot)") from e
     names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_ACTUATOR, i) for i in range(m.nu)]
     return {
         "model": "mujoco_menagerie/unitree_g1 (scene_mjx.xml)",
@@ -333,7 +341,7 @@ def describe(meta: Mapping, networks, obs_clip: float, with_robot: bool = True) 
     d = {"format": EXPORT_FORMAT, "format_version": EXPORT_VERSION, "opset": OPSET,
          "env_kind": kind, "activation": module.activation, "obs_clip": float(obs_clip),
          "normalized_inputs": ["proprio"], "input_order": [], "inputs": inputs,
-         "outputs": outputs, "action_size": A}
+         "outputs": outputs, "action_size": A, "step": meta.get("step")}
     if module.has_lidar:
         N = spec["lidar"][0][0]
         G = int(module.gru_size)
@@ -417,14 +425,22 @@ def export_onnx(checkpoint_dir: str, out_path: str, step: int | None = None,
     out_path = os.fspath(out_path)
     parent = os.path.dirname(os.path.abspath(out_path))
     os.makedirs(parent, exist_ok=True)
-    tmp = out_path + ".tmp"
-    with open(tmp, "wb") as f:
-        f.write(model.SerializeToString())
-    os.replace(tmp, out_path)
+    # Both files are written in full before either replaces its old self (per-process
+    # temporary names). The model carries the description too, and OnnxPolicy refuses a
+    # pair that disagrees, so a kill between the two renames cannot go unnoticed.
     jpath = meta_path(out_path)
-    with open(jpath + ".tmp", "w") as f:
-        json.dump(desc, f, indent=1)
-    os.replace(jpath + ".tmp", jpath)
+    tmp_model, tmp_json = (f"{p}.tmp.{os.getpid()}" for p in (out_path, jpath))
+    try:
+        with open(tmp_model, "wb") as f:
+            f.write(model.SerializeToString())
+        with open(tmp_json, "w") as f:
+            json.dump(desc, f, indent=1)
+        os.replace(tmp_model, out_path)
+        os.replace(tmp_json, jpath)
+    finally:
+        for p in (tmp_model, tmp_json):
+            if os.path.exists(p):
+                os.remove(p)
     return out_path, jpath
 
 
@@ -503,10 +519,14 @@ def main(argv=None) -> int:
     ap.add_argument("--no-verify", action="store_true",
                     help="skip the JAX-vs-ONNX check on random inputs")
     ap.add_argument("--tolerance", type=float, default=1e-5)
+    ap.add_argument("--no-robot", action="store_true",
+                    help="leave the robot description (default pose, joint order, PD gains "
+                         "from the Menagerie model) out of the JSON")
     args = ap.parse_args(argv)
     from shc.agents.checkpoint import CheckpointError
     try:
-        onnx_path, json_path = export_onnx(args.checkpoint, args.out, args.step)
+        onnx_path, json_path = export_onnx(args.checkpoint, args.out, args.step,
+                                           with_robot=not args.no_robot)
     except (ExportError, CheckpointError, ModuleNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

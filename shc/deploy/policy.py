@@ -20,19 +20,35 @@ class PolicyInputError(ValueError):
     """An observation does not match what the exported model expects."""
 
 
-def load_meta(onnx_path: str) -> dict:
-    """The JSON description of an exported model (beside it, else its metadata_props)."""
+def load_meta(onnx_path: str, session=None) -> dict:
+    """The JSON description an exported model carries in its ``metadata_props``.
+
+    The copy beside the model (``<model>.onnx.json``, for people and other tools) must
+    agree with it: a stale or half-rewritten pair raises instead of running the model
+    with another export's action scale or layout.
+    """
+    if session is None:
+        import onnxruntime as ort
+        session = ort.InferenceSession(os.fspath(onnx_path), providers=["CPUExecutionProvider"])
+    props = session.get_modelmeta().custom_metadata_map
+    if "shc" not in props:
+        raise PolicyInputError(f"{onnx_path} carries no 'shc' metadata (not written by "
+                               "shc.export); re-export it with python -m shc.export")
+    meta = json.loads(props["shc"])
     jp = meta_path(onnx_path)
     if os.path.exists(jp):
         with open(jp) as f:
-            return json.load(f)
-    import onnxruntime as ort
-    sess = ort.InferenceSession(os.fspath(onnx_path), providers=["CPUExecutionProvider"])
-    props = sess.get_modelmeta().custom_metadata_map
-    if "shc" not in props:
-        raise FileNotFoundError(f"{jp} is missing and {onnx_path} carries no 'shc' metadata; "
-                                "re-export it with python -m shc.export")
-    return json.loads(props["shc"])
+            try:
+                beside = json.load(f)
+            except json.JSONDecodeError as e:
+                raise PolicyInputError(f"{jp} is not valid JSON ({e}); re-export the policy "
+                                       "with python -m shc.export") from e
+        if beside != meta:
+            raise PolicyInputError(
+                f"{jp} does not match the metadata embedded in {onnx_path} (a stale or "
+                "half-written export); re-export with python -m shc.export, or delete the "
+                ".json to use the model's own")
+    return meta
 
 
 class OnnxPolicy:
@@ -55,7 +71,7 @@ class OnnxPolicy:
             so.intra_op_num_threads = int(threads)
             so.inter_op_num_threads = 1
         self.session = ort.InferenceSession(onnx_path, so, providers=["CPUExecutionProvider"])
-        self.meta = load_meta(onnx_path)
+        self.meta = load_meta(onnx_path, self.session)
         self.path = onnx_path
         ins = {i.name: i for i in self.session.get_inputs()}
         self.input_names = [i.name for i in self.session.get_inputs()]
