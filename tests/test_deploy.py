@@ -340,6 +340,69 @@ def test_runner_detects_obstacle_contact(runner):
     assert r.metrics()["collision"]
 
 
+@pytest.fixture(scope="module")
+def committed_onnx(tmp_path_factory):
+    """The committed P3O-CBF export as ONNX (its LiDAR keeps 1000 of 4000 rays)."""
+    ckpt = os.path.join(os.path.dirname(__file__), "..", "training", "p3o_cbf", "policy")
+    if not os.path.exists(os.path.join(ckpt, ckpt_lib.POLICY_FILE)):
+        pytest.skip("no committed training/p3o_cbf/policy")
+    out = str(tmp_path_factory.mktemp("committed") / "p3o_cbf.onnx")
+    onnx_export.export_onnx(ckpt, out)
+    return ckpt, out
+
+
+def test_committed_export_parity(committed_onnx):
+    ckpt, onnx_path = committed_onnx
+    assert onnx_export.verify(ckpt, onnx_path, steps=5) < 1e-5
+
+
+def test_runner_observation_matches_the_training_env(committed_onnx):
+    """After 25 C-MuJoCo steps, NavEnv._observe of the same state, history and pattern
+    index gives the runner's observation (proprio frames in order and frame, LiDAR)."""
+    from mujoco import mjx
+
+    from shc import evaluate
+    from shc.deploy import mujoco_runner as mr
+    from shc.envs import nav
+    from shc.envs import obstacles as obs_lib
+    from shc.envs import scenarios as scen
+
+    ckpt, onnx_path = committed_onnx
+    r = mr.MujocoRunner(onnx_path, "suspended", seed=0, lidar_noise=False)
+    r.reset()
+    for _ in range(25):
+        r.step()
+    hist, prev_qvel, lidar_index = r.history.copy(), r.prev_qvel.copy(), r.lidar_index
+    action = r.step()["action"].astype(np.float32)
+    d = r.data
+    env = nav.NavEnv(evaluate.load_env_config(ckpt))
+    params = evaluate.eval_params(env)
+    layout = scen.make_layout("suspended", scen.trial_keys("suspended", 0, 1)[0],
+                              env.slot_kinds)
+    st = env.reset_to_layout(params, jax.random.PRNGKey(0), layout)
+    o = obs_lib.Obstacles(**{k: jnp.asarray(v) for k, v in r.obst.items()})
+    md = mjx.make_data(env.mj_model).replace(
+        qpos=jnp.asarray(d.qpos, jnp.float32), qvel=jnp.asarray(d.qvel, jnp.float32),
+        ctrl=jnp.asarray(d.ctrl, jnp.float32), mocap_pos=obs_lib.parked_pos(o),
+        mocap_quat=obs_lib.yaw_quat(o.yaw))
+    md = mjx.forward(env._model(st.info.sys), md)  # noqa: SLF001
+    info = st.info.replace(history=jnp.asarray(hist), prev_qvel=jnp.asarray(prev_qvel),
+                           lidar_index=jnp.asarray(lidar_index, jnp.int32), obstacles=o,
+                           step=jnp.asarray(26))
+    observe = jax.jit(lambda p, dd, i, a, c: env._observe(  # noqa: SLF001
+        p, dd, i, a, key=None, next_command=c))
+    obs, _, _ = observe(params, md, info, jnp.asarray(action),
+                        jnp.asarray(r.command, jnp.float32))
+    pj, pn = np.asarray(obs["proprio"]), r.obs["proprio"]
+    # joint accelerations reach ~1e2 rad/s^2: float32 rounding of the difference
+    np.testing.assert_allclose(pn, pj, atol=1e-4, rtol=1e-5)
+    mj, mn = np.asarray(obs["lidar_mask"]), r.obs["lidar_mask"]
+    assert mn.shape == (1000,) and mn.sum() > 100
+    assert np.mean(mj != mn) < 0.002
+    both = mj & mn
+    np.testing.assert_allclose(r.obs["lidar"][both], np.asarray(obs["lidar"])[both], atol=2e-4)
+
+
 def test_runner_detects_a_physics_blow_up(runner, tmp_path, monkeypatch):
     """C MuJoCo resets a NaN state to the zero pose (finite again): still a divergence."""
     monkeypatch.chdir(tmp_path)  # MuJoCo's warning writes MUJOCO_LOG.TXT in the cwd
