@@ -409,6 +409,22 @@ def test_critic_warmup_leaves_the_actor_as_it_is(setup):
         assert float(s.opt_state.hyperparams["learning_rate"]) == lr0
     assert not same(hosts[3], hosts[2], "actor")  # after the warm-up the actor learns
 
+    # The actor's Adam state (step count, moments) stays at its init through the warm-up,
+    # so its first step afterwards is a first Adam step (not one bias-corrected for the
+    # critics' steps: 1.6-3x too large); the critics' state moves on.
+    def opt_leaves(s, actor_part):
+        flat = jax.tree_util.tree_flatten_with_path(s.opt_state)[0]
+        return [np.asarray(x) for p, x in flat
+                if (learner_lib.ACTOR_OPT_STATE in jax.tree_util.keystr(p)) == actor_part]
+
+    for s in hosts[1:3]:
+        for x, y in zip(opt_leaves(s, True), opt_leaves(hosts[0], True)):
+            np.testing.assert_array_equal(x, y)
+        assert any(not np.array_equal(x, y) for x, y in zip(opt_leaves(s, False),
+                                                             opt_leaves(hosts[0], False)))
+    counts = [int(x) for x in opt_leaves(hosts[3], True) if x.dtype == np.int32]
+    assert counts and set(counts) == {cfg.agent.num_epochs * cfg.agent.num_minibatches}
+
 
 def test_exact_resume_bit_for_bit(setup, tmp_path):
     cfg, env, learner = setup

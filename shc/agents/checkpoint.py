@@ -389,8 +389,15 @@ class Checkpointer:
                     problems.append(f"{path}: checkpoint has {s['dtype']}{s['shape']}, current "
                                     f"state has {info['dtype']}{info['shape']}")
         if problems:
+            hint = ""
+            if cur_paths != saved_paths and all(
+                    p.startswith(".opt_state") for p in set(cur_paths) ^ set(saved_paths)):
+                hint = ("\nOnly the optimizer state's layout differs (since 2026-12-18 the "
+                        "actor and the critics have Adam states of their own): continue the "
+                        "run from it with train.init_from=<its workdir> "
+                        "train.init_continue=True (fresh Adam moments, all else taken over)")
             raise CheckpointError(f"{where} does not match the current training state:\n  - "
-                                  + "\n  - ".join(problems[:20]))
+                                  + "\n  - ".join(problems[:20]) + hint)
         _, values = self.restore_arrays(step, meta)
         if not use_env and meta.get("includes_env_state"):
             values = [v for v, s in zip(values, meta["leaves"])

@@ -226,19 +226,46 @@ class Learner:
         }
 
 
+def _param_labels(params):
+    """``"actor"`` for the subtrees the actor reads (its optimizer state), else ``"critic"``."""
+    return {k: jax.tree.map(lambda _, k=k: "actor" if k in nets_lib.ACTOR_PARAMS else "critic",
+                            v) for k, v in params.items()}
+
+
+ACTOR_OPT_STATE = "inner_states['actor']"  # keystr of the actor's Adam state in opt_state
+
+
 def make_optimizer(agent_cfg) -> optax.GradientTransformation:
-    """Adam with global-norm clipping; the learning rate is an injected hyperparameter
-    (``opt_state.hyperparams["learning_rate"]``) so the adaptive-KL schedule can set it."""
+    """Adam with global-norm clipping (over all parameters); the learning rate is an
+    injected hyperparameter (``opt_state.hyperparams["learning_rate"]``) so the
+    adaptive-KL schedule can set it.
+
+    The actor's and the critics' parameters have Adam states of their own (same
+    learning rate; per-parameter Adam is unchanged by the split, but the step counts
+    are separate), so that a critic warm-up (``agent.critic_warmup_steps``) can leave
+    the actor's state untouched: its first step afterwards is a first Adam step.
+    """
     max_norm = float(_cfg_get(agent_cfg, "max_grad_norm", 1.0))
 
     def make(learning_rate):
         parts = []
         if max_norm > 0:
             parts.append(optax.clip_by_global_norm(max_norm))
-        parts.append(optax.adam(learning_rate, eps=1e-5))
+        adam = optax.adam(learning_rate, eps=1e-5)
+        parts.append(optax.multi_transform({"actor": adam, "critic": adam}, _param_labels))
         return optax.chain(*parts)
 
     return optax.inject_hyperparams(make)(learning_rate=float(agent_cfg.learning_rate))
+
+
+def _hold_actor_state(new_state, old_state, on):
+    """``new_state`` with the actor's Adam state (count, moments) of ``old_state`` while
+    ``on`` is 0 (critic warm-up: Adam would count steps the actor did not take)."""
+    def pick(path, n, o):
+        if ACTOR_OPT_STATE in jax.tree_util.keystr(path):
+            return jnp.where(on > 0, n, o)
+        return n
+    return jax.tree_util.tree_map_with_path(pick, new_state, old_state)
 
 
 def make_learner(env, cfg, mesh=None) -> Learner:
@@ -469,7 +496,10 @@ def make_learner(env, cfg, mesh=None) -> Learner:
             lr = jnp.where(stats["actor_on"] > 0, lr_new, lr) if critic_warmup > 0 else lr_new
             opt_state = opt_state._replace(
                 hyperparams={**opt_state.hyperparams, "learning_rate": lr.astype(jnp.float32)})
-        updates, opt_state = optimizer.update(grads, opt_state, params)
+        updates, new_opt_state = optimizer.update(grads, opt_state, params)
+        if critic_warmup > 0:  # (the actor's updates are 0: zero gradients, zero moments)
+            new_opt_state = _hold_actor_state(new_opt_state, opt_state, stats["actor_on"])
+        opt_state = new_opt_state
         params = optax.apply_updates(params, updates)
         aux["train/grad_norm"] = jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(grads)))
         return (params, opt_state) + tuple(carry[2:]), aux
