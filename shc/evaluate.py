@@ -611,7 +611,10 @@ def evaluate(policies: Sequence[Policy], scenarios: Sequence[str], *, trials: in
     if env_cfg is None:
         mjx = [p for p in policies if p.kind == "mjx"]
         env_cfg = mjx[0].env_cfg if mjx else default_env_config()
-    mesh = parallel.make_mesh(num_devices, jax.local_devices())
+    try:
+        mesh = parallel.make_mesh(num_devices, jax.local_devices())
+    except ValueError as e:  # e.g. more devices than this process has
+        raise ArgumentError(f"--num-devices: {e}") from None
     slot_kinds = slot_kinds_of(env_cfg)
     batch = make_batch(scenarios, trials, ablation_runs, seed, slot_kinds,
                        float(env_cfg.ctrl_dt), max_steps) if scenarios else None

@@ -44,6 +44,7 @@ import json
 import math
 import os
 import signal
+import sys
 import time
 from typing import Any, Callable
 
@@ -514,13 +515,24 @@ def main(argv):
     del argv
     from absl import flags, logging
 
+    from shc.agents import checkpoint as ckpt_lib
+
     parallel.initialize_distributed()  # before anything touches a device
     logging.set_verbosity(logging.WARNING)  # orbax logs every file operation at INFO
 
     cfg = flags.FLAGS.config
+    try:
+        cfg.keys()  # a config file that failed to load raises its error here
+    except OSError as e:
+        raise SystemExit(f"error: --config: {e}") from None
     if not flags.FLAGS.workdir:
         raise SystemExit("--workdir is required")
-    train(cfg, flags.FLAGS.workdir, log=lambda s: print(s, flush=True))
+    try:
+        train(cfg, flags.FLAGS.workdir, log=lambda s: print(s, flush=True))
+    except ckpt_lib.CheckpointError as e:  # incompatible / unreadable checkpoint to resume
+        raise SystemExit(f"error: {e}") from None
+    except ValueError as e:  # a config the run cannot take (messages name the key)
+        raise SystemExit(f"error: {e}") from None
 
 
 def _define_flags():
@@ -532,9 +544,47 @@ def _define_flags():
     flags.mark_flags_as_required(["config", "workdir"])
 
 
+def override_error(argv, e: Exception) -> str | None:
+    """The message for a ``--config.<key>=...`` override naming a key the config lacks
+    (ml_collections raises a KeyError / AttributeError naming only the last part)."""
+    while e.args and isinstance(e.args[0], Exception):  # AttributeError(KeyError(...))
+        e = e.args[0]
+    text = e.args[0] if e.args and isinstance(e.args[0], str) else str(e)
+    name, _, hint = text.partition("\n")
+    name = name.strip("'\"")
+    for arg in argv[1:]:
+        if not arg.startswith("--config."):
+            continue
+        key = arg[len("--config."):].split("=", 1)[0]
+        if name in key.split("."):
+            return (f"error: {arg}: the config has no key {key!r}"
+                    + (f" ({hint.strip()})" if hint.strip() else ""))
+    return None
+
+
+def _parse_flags(argv):
+    """absl's flag parsing, with a bad ``--config.<key>`` override as a one-line error."""
+    from absl import app, flags
+
+    try:
+        return flags.FLAGS(argv)
+    except flags.Error as e:  # as absl's own parser: the message and the usage hint
+        print(f"FATAL Flags parsing error: {e}", file=sys.stderr)
+        print("Pass --helpshort or --helpfull to see help on flags.", file=sys.stderr)
+        sys.exit(1)
+    except (KeyError, AttributeError) as e:
+        msg = override_error(argv, e)
+        if msg is None:
+            raise
+        raise app.UsageError(msg) from None
+
+
 if __name__ == "__main__":
     from absl import app
 
     parallel.initialize_distributed()  # before the config file (and anything else) runs
     _define_flags()
-    app.run(main)
+    try:
+        app.run(main, flags_parser=_parse_flags)
+    except app.UsageError as e:
+        raise SystemExit(str(e)) from None

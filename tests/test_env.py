@@ -66,6 +66,27 @@ def test_unknown_config_values_fail_clearly():
             nav.NavEnv(cfg)
 
 
+def test_lidar_self_occlusion_is_a_config_key(g1_env):
+    """``env.lidar.self_occlusion`` (README) is a key of every G1 variant's config, so the
+    command line can set it; on, the robot's links but the torso's occlude."""
+    from configs import g1 as g1_configs
+    from shc.envs import lidar_obs
+    from shc.lidar import sensor
+
+    for variant in ("p3o_cbf", "p3o", "ppo_shaping", "ppo_lag", "locomotion", "smoke"):
+        assert g1_configs.get_config(variant).env.lidar.self_occlusion is False, variant
+    cfg = sensor.default_config()
+    cfg.n_rays, cfg.self_occlusion = 128, True
+    lo = lidar_obs.LidarObs(cfg, g1_env)
+    m, info = g1_env.mj_model, g1_env.info
+    ids, robot_ids = (set(np.asarray(x).tolist()) for x in (lo.occluder_ids,
+                                                             info.robot_geom_ids))
+    assert ids and ids < robot_ids  # the torso's geoms do not occlude
+    assert all(m.geom_bodyid[g] != info.torso_body_id for g in ids)
+    cfg.self_occlusion = False
+    assert lidar_obs.LidarObs(cfg, g1_env).occluder_ids is None
+
+
 # -------------------------------------------------------------------------- geometry
 def _layout(kind, pos, size, yaw=0.0, vel=(0.0, 0.0, 0.0), human=False):
     o = obs_lib.empty((kind,))

@@ -515,7 +515,9 @@ def test_cli_bad_arguments_fail_clearly():
     for extra, msg in ((["--scenarios", "narrow,narrow"], "scenarios must be unique"),
                        (["--scenarios", "narrow", "--trials", "0"], "trials per scenario"),
                        (["--scenarios", "ablation", "--ablation-runs", "0"], "ablation runs"),
-                       (["--scenarios", "narrow", "--max-steps", "0"], "max steps must be")):
+                       (["--scenarios", "narrow", "--max-steps", "0"], "max steps must be"),
+                       (["--scenarios", "narrow", "--num-devices", "999"],
+                        "--num-devices: num_devices=999 but only")):
         with pytest.raises(SystemExit, match=f"error: {msg}"):
             evaluate.main(["--policy", "blind"] + extra)
 

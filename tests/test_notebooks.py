@@ -33,8 +33,13 @@ def test_notebook_runs(path, tmp_path, monkeypatch):
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join(
         [str(ROOT)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
     monkeypatch.setenv("MPLBACKEND", "Agg")
-    monkeypatch.setenv("SHC_RUNS", str(tmp_path / "runs"))  # empty: notebook 02's demo path
-    monkeypatch.setenv("SHC_POLICIES", str(tmp_path / "policies"))
+    # The notebooks look for runs/ and policies/ at the checkout's root (the folder above
+    # notebooks/ holding configs/g1.py); here none: notebook 02's demo path, notebook
+    # 03's scripted references.
+    (tmp_path / "configs").mkdir()
+    (tmp_path / "configs" / "g1.py").write_text("# marks the checkout root\n")
+    monkeypatch.delenv("SHC_RUNS", raising=False)
+    monkeypatch.delenv("SHC_POLICIES", raising=False)
     monkeypatch.delenv("SHC_FIG_DIR", raising=False)
     monkeypatch.delenv("MUJOCO_GL", raising=False)
     monkeypatch.delenv("DISPLAY", raising=False)
@@ -44,3 +49,8 @@ def test_notebook_runs(path, tmp_path, monkeypatch):
     client.execute()  # raises CellExecutionError on the first failing cell
     figs = list((work / "figures").glob("**/*.png"))
     assert figs, f"{path.name} saved no figure"
+    text = "".join(o.get("text", "") for c in nb.cells for o in c.get("outputs", []))
+    if path.stem.startswith("02"):
+        assert f"No runs under {tmp_path / 'runs'}" in text, text[-2000:]
+    if path.stem.startswith("03"):
+        assert f"no {tmp_path / 'policies'}/ folder" in text, text[-2000:]

@@ -806,6 +806,37 @@ def _signal_after(cmd, env, prefix, sig, timeout=300):
     return p.returncode, "".join(lines) + rest
 
 
+def test_cli_bad_inputs_are_one_line_errors(tmp_path):
+    """An unknown override key (named in full), a missing config file and a config the
+    run cannot take end with an ``error:`` line, not a traceback."""
+    wd = str(tmp_path / "run")
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    bad_file = [sys.executable, "-m", "shc.train", "--config",
+                os.path.join(REPO, "configs/nope.py"), "--workdir", wd]
+    cases = [(_cli(wd, "--config.train.num_envz=2"),
+              "error: --config.train.num_envz=2: the config has no key 'train.num_envz' "
+              '(Did you mean "num_envs"'),
+             (_cli(wd, "--config.trian.num_envs=2"), "no key 'trian.num_envs'"),
+             (bad_file, "configs/nope.py"),
+             (_cli(wd, "--config.train.init_continue=True"),
+              "error: train.init_continue=True needs train.init_from")]
+    for cmd, want in cases:
+        r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+        assert r.returncode != 0 and "Traceback" not in r.stderr, r.stderr
+        assert want in r.stderr, r.stderr
+
+
+def test_override_error_names_the_full_key():
+    from shc import train as train_lib
+
+    argv = ["train", "--workdir=x", "--config.env.lidar.n_rayz=4"]
+    err = AttributeError(KeyError("'n_rayz'\nDid you mean \"n_rays\" instead of \"n_rayz\"?"))
+    assert train_lib.override_error(argv, err) == (
+        "error: --config.env.lidar.n_rayz=4: the config has no key 'env.lidar.n_rayz' "
+        '(Did you mean "n_rays" instead of "n_rayz"?)')
+    assert train_lib.override_error(argv, KeyError("'other'")) is None
+
+
 def test_cli_runs_checkpoints_and_resumes(tmp_path):
     wd = str(tmp_path / "run")
     env = dict(os.environ, JAX_PLATFORMS="cpu",

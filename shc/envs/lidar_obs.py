@@ -42,8 +42,7 @@ def obstacle_geoms(o: obs_lib.Obstacles, slot_kinds) -> geoms_lib.Geoms:
 
 class LidarObs:
     def __init__(self, cfg, env):
-        unknown = set(cfg.keys()) - set(sensor.default_config().keys()) - {"enabled",
-                                                                           "self_occlusion"}
+        unknown = set(cfg.keys()) - set(sensor.default_config().keys()) - {"enabled"}
         if unknown:
             raise ValueError(f"unknown env.lidar key(s) {sorted(unknown)}")
         self.cfg = cfg

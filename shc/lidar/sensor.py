@@ -237,6 +237,9 @@ def default_config() -> ml_collections.ConfigDict:
   cfg.dropout = 0.0
   cfg.mount_pos_noise = 0.0  # m (std per axis)
   cfg.mount_rot_noise_deg = 0.0  # deg (std per rotation-vector axis)
+  # the robot's links (but the torso / head carrying the sensor) block rays; used by the
+  # env (shc.envs.lidar_obs), not by ``scan`` itself (it takes the occluders as geoms)
+  cfg.self_occlusion = False
   return cfg
 
 
