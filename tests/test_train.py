@@ -24,6 +24,7 @@ from configs import g1 as g1_configs
 from shc.agents import CheckpointError, load_policy
 from shc.agents import checkpoint as ckpt_lib
 from shc.agents import learner as learner_lib
+from shc.agents import networks as nets_lib
 from shc.agents import normalizer as norm_lib
 from shc.envs.toy import ToyEnv
 
@@ -424,6 +425,40 @@ def test_critic_warmup_leaves_the_actor_as_it_is(setup):
                                                              opt_leaves(hosts[0], False)))
     counts = [int(x) for x in opt_leaves(hosts[3], True) if x.dtype == np.int32]
     assert counts and set(counts) == {cfg.agent.num_epochs * cfg.agent.num_minibatches}
+
+
+def test_update_replays_the_rollout_and_timeouts_bootstrap_their_final_state(setup):
+    """The update's forward pass over an unroll (from the carry stored at its start, GRU
+    reset where ``first``) gives the rollout's log-probs and values; ``next_value`` is
+    the next step's value within an episode and, at a time-out, the value of the final
+    observation (not of the reset state that follows it)."""
+    cfg, _, _ = setup
+    cfg = copy.deepcopy(cfg)
+    with cfg.unlocked():
+        cfg.train.num_envs, cfg.train.unroll_length = 8, 16
+        cfg.env.episode_length = 7  # time-outs inside the unroll
+    env = ToyEnv(cfg.env)
+    learner = learner_lib.make_learner(env, cfg)
+    state = learner.init(jax.random.PRNGKey(0))
+    for _ in range(2):
+        state, _ = learner.train_step(state)
+    host = jax.device_get(state)
+    traj, _, _ = learner.train_step.collect(state, learner.train_step.env_params)
+    traj = jax.device_get(traj)
+    obs = norm_lib.normalize(host.normalizer, traj["obs"], cfg.agent.obs_clip)
+    out, _ = learner.networks.apply(host.params, obs, host.rollout.carry, traj["first"])
+    logp = nets_lib.gaussian_log_prob(out["mean"], out["log_std"], traj["action"])
+    np.testing.assert_allclose(logp, traj["logp"], atol=1e-4)
+    np.testing.assert_allclose(out["value"], traj["value"], atol=1e-4)
+    np.testing.assert_allclose(out["cost_value"], traj["cost_value"], atol=1e-4)
+    np.testing.assert_array_equal(traj["first"][1:], traj["done"][:-1])
+    within = traj["done"][:-1] == 0
+    np.testing.assert_allclose(traj["next_value"][:-1][within], traj["value"][1:][within],
+                               atol=1e-5)
+    timeout = (traj["truncated"][:-1] > 0)
+    assert timeout.sum() >= 8  # every env timed out at least once
+    gap = np.abs(traj["next_value"][:-1] - traj["value"][1:])[timeout]
+    assert np.all(gap > 1e-6), gap  # the final observation's value, not the reset state's
 
 
 def test_exact_resume_bit_for_bit(setup, tmp_path):
