@@ -285,6 +285,31 @@ def test_training_layout_api_unchanged():
     assert not bool(o.active.any())  # difficulty 0: no obstacles
 
 
+def test_training_obstacle_draws_are_independent():
+    """Every drawn quantity has a key of its own: a sphere's radius does not fix its
+    height, a capsule's radius its length, a pillar's radius its height, a box's size
+    whether it is used (one key shared by two draws made these correlations 1.0)."""
+    cfg = scenarios.default_training_config()
+    slots = obs_lib.DEFAULT_SLOTS
+    keys = jax.random.split(jax.random.PRNGKey(11), 2000)
+    o = jax.jit(jax.vmap(lambda k: scenarios.random_obstacles(
+        k, slots, jnp.zeros(2), jnp.array([6.0, 0.0]), cfg, 1.0)))(keys)
+    size, pos, active = (np.asarray(x) for x in (o.size, o.pos, o.active))
+    kinds = np.asarray(slots)
+
+    def first(kind):
+        return int(np.flatnonzero(kinds == kind)[0])
+
+    sph, cap, cyl, box = (first(k) for k in (obs_lib.SPHERE, obs_lib.CAPSULE,
+                                              obs_lib.CYLINDER, obs_lib.BOX))
+    pairs = {"sphere radius / height": (size[:, sph, 0], pos[:, sph, 2]),
+             "capsule radius / half-length": (size[:, cap, 0], size[:, cap, 1]),
+             "pillar radius / half-height": (size[:, cyl, 0], size[:, cyl, 1]),
+             "box half-x / used": (size[:, box, 0], active[:, box].astype(float))}
+    for name, (a, b) in pairs.items():
+        assert abs(np.corrcoef(a, b)[0, 1]) < 0.1, (name, np.corrcoef(a, b)[0, 1])
+
+
 # ----------------------------------------------------------------------- curriculum
 def test_curriculum_rises_with_success_and_falls_with_failure():
     cfg = curriculum.default_config()

@@ -70,7 +70,10 @@ def random_obstacles(key, slot_kinds, start_xy, goal_xy, cfg, difficulty):
     """Obstacles around the segment start -> goal (see module doc)."""
     o = obs_lib.empty(slot_kinds)
     k = len(slot_kinds)
-    ks = jax.random.split(key, 12)
+    # One key per drawn quantity: with JAX's partitionable threefry, fold_in(key, i) is
+    # split(key, n)[i], and one key used for two draws ties them (e.g. a sphere's radius
+    # would fix its height).
+    ks = jax.random.split(key, 19)
     kind = o.kind
     path = goal_xy - start_xy
     length = jnp.linalg.norm(path)
@@ -86,18 +89,18 @@ def random_obstacles(key, slot_kinds, start_xy, goal_xy, cfg, difficulty):
     bx = _u(ks[2], 0.1, 0.5, (k, 2))
     suspended = jax.random.bernoulli(ks[3], cfg.suspended_prob, (k,)) & is_box
     bz_stand = _u(ks[4], 0.3, 1.0, (k,))
-    bz_thin = _u(ks[4], 0.05, 0.15, (k,))
-    bottom = _u(ks[5], 0.6, 1.1, (k,))
+    bz_thin = _u(ks[5], 0.05, 0.15, (k,))
+    bottom = _u(ks[6], 0.6, 1.1, (k,))
     box_hz = jnp.where(suspended, bz_thin, bz_stand)
     box_z = jnp.where(suspended, bottom + bz_thin, bz_stand)
     # People: capsules standing on the floor.
-    r_cap = _u(ks[6], 0.2, 0.3, (k,))
-    hl_cap = _u(ks[6], 0.45, 0.6, (k,))
+    r_cap = _u(ks[7], 0.2, 0.3, (k,))
+    hl_cap = _u(ks[8], 0.45, 0.6, (k,))
     # Pillars and hanging spheres.
-    r_cyl = _u(ks[7], 0.1, 0.4, (k,))
-    hz_cyl = _u(ks[7], 0.5, 1.0, (k,))
-    r_sph = _u(ks[8], 0.1, 0.3, (k,))
-    z_sph = _u(ks[8], 0.4, 1.5, (k,))
+    r_cyl = _u(ks[9], 0.1, 0.4, (k,))
+    hz_cyl = _u(ks[10], 0.5, 1.0, (k,))
+    r_sph = _u(ks[11], 0.1, 0.3, (k,))
+    z_sph = _u(ks[12], 0.4, 1.5, (k,))
 
     size = jnp.where(is_box[:, None], jnp.concatenate([bx, box_hz[:, None]], -1),
            jnp.where(is_cap[:, None], jnp.stack([r_cap, hl_cap, jnp.zeros(k)], -1),
@@ -106,22 +109,22 @@ def random_obstacles(key, slot_kinds, start_xy, goal_xy, cfg, difficulty):
     z = jnp.where(is_box, box_z, jnp.where(is_cap, hl_cap + r_cap,
                   jnp.where(is_cyl, hz_cyl, z_sph)))
     pos = jnp.concatenate([xy, z[:, None]], -1)
-    yaw = _u(ks[9], -jnp.pi, jnp.pi, (k,))
+    yaw = _u(ks[13], -jnp.pi, jnp.pi, (k,))
 
     # People walk across or against the path at a difficulty-scaled speed.
-    moving = jax.random.bernoulli(ks[10], cfg.dynamic_prob, (k,)) & is_cap
-    heading = _u(ks[11], -jnp.pi, jnp.pi, (k,))
-    speed = _u(jax.random.fold_in(key, 1), cfg.human_speed[0], cfg.human_speed[1], (k,))
+    moving = jax.random.bernoulli(ks[14], cfg.dynamic_prob, (k,)) & is_cap
+    heading = _u(ks[15], -jnp.pi, jnp.pi, (k,))
+    speed = _u(ks[16], cfg.human_speed[0], cfg.human_speed[1], (k,))
     speed = speed * jnp.clip(difficulty, 0.0, 1.0)
     vel = jnp.stack([jnp.cos(heading), jnp.sin(heading), jnp.zeros(k)], -1) * speed[:, None]
     vel = jnp.where(moving[:, None], vel, 0.0)
     # Start moving agents back along their heading so they cross the path mid-episode.
     pos = pos - jnp.where(moving[:, None], vel * 3.0, 0.0)
 
-    active = jax.random.bernoulli(jax.random.fold_in(key, 2),
+    active = jax.random.bernoulli(ks[17],
                                   cfg.fill_prob * jnp.clip(difficulty, 0.0, 1.0), (k,))
     if float(cfg.lane_half_width) > 0:  # a config constant: the program has it or not
-        k_lane, k_side = jax.random.split(jax.random.fold_in(key, 3))
+        k_lane, k_side = jax.random.split(ks[18])
         off = _u(k_lane, -float(cfg.lane_lateral), float(cfg.lane_lateral), (2,))
         lane = jnp.stack([start_xy, start_xy + length / 3 * along + off[0] * perp,
                           start_xy + 2 * length / 3 * along + off[1] * perp, goal_xy])
