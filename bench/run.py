@@ -371,6 +371,8 @@ def bench_brax(n, unroll_length=24, num_minibatches=4, epochs=5, steps_per_epoch
     from shc.envs import brax_env, nav
     _shim_device_put_replicated()
     cfg = nav.default_config()
+    brax_episode = int(cfg.episode_length)
+    cfg.episode_length = brax_episode + 1  # Brax's time limit first: a truncation to it
     env = brax_env.BraxNavEnv(nav.NavEnv(cfg))
     batch = n // num_minibatches
     per_step = batch * num_minibatches * unroll_length
@@ -393,7 +395,7 @@ def bench_brax(n, unroll_length=24, num_minibatches=4, epochs=5, steps_per_epoch
                                 activation=jax.nn.elu)
     brax_ppo.train(env, num_timesteps=3 * steps_per_epoch * per_step, num_envs=n,
                    network_factory=factory,
-                   episode_length=int(cfg.episode_length), unroll_length=unroll_length,
+                   episode_length=brax_episode, unroll_length=unroll_length,
                    batch_size=batch, num_minibatches=num_minibatches,
                    num_updates_per_batch=epochs, normalize_observations=True,
                    num_evals=4, run_evals=False, progress_fn=progress, seed=0)

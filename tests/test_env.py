@@ -170,6 +170,12 @@ def test_sector_observation():
                                     closest, o)
     np.testing.assert_allclose(s[6, 0], 1.5, atol=1e-5)
     np.testing.assert_allclose(s[4, 0], 2.5, atol=1e-5)
+    # Walking along its heading (+y) at 0.5 m/s: velocities relative to the robot, in
+    # its heading frame (x ahead, y left).
+    s = geometry.sector_observation(jnp.zeros(2), jnp.asarray(np.pi / 2),
+                                    jnp.array([0.0, 0.5]), dist, closest, o)
+    np.testing.assert_allclose(s[6], [1.5, -0.5, 1.0], atol=1e-5)  # world (-1, -0.5)
+    np.testing.assert_allclose(s[4], [2.5, -0.5, 0.0], atol=1e-5)  # static, behind
 
 
 def test_segment_segment_distance_against_mujoco():
@@ -424,6 +430,41 @@ def test_reset_step_shapes_and_determinism(g1_env, g1_fns):
     np.testing.assert_array_equal(t1.obs["proprio"][:, -2], s1.obs["proprio"][:, -1])
     # ... and the command slot the command the next action is asked to follow.
     np.testing.assert_allclose(t1.obs["proprio"][:, -1, -3:], t1.info.command, atol=1e-6)
+    # One more step: the frames shift by one (oldest first), the actions in their slots.
+    act2 = -0.5 * act
+    u = step(p, t1, act2)
+    np.testing.assert_array_equal(u.obs["proprio"][:, -2], t1.obs["proprio"][:, -1])
+    np.testing.assert_array_equal(u.obs["proprio"][:, :-2], s1.obs["proprio"][:, 2:])
+    np.testing.assert_allclose(u.obs["proprio"][:, -2:, 87:116],
+                               np.stack([act, act2], 1), atol=1e-6)
+
+
+def test_reset_observation_is_noisy_like_every_other(g1_env, g1_fns):
+    reset, _ = g1_fns
+    keys = jax.random.split(jax.random.PRNGKey(4), 2)
+    clean = reset(nominal_params(g1_env), keys).obs["proprio"]
+    noisy = reset(nominal_params(g1_env).replace(noise_level=jnp.array(1.0)), keys)
+    noisy = noisy.obs["proprio"]
+    assert not np.allclose(clean, noisy)
+    for h in (clean, noisy):  # the first frame fills the whole history
+        np.testing.assert_array_equal(h, np.broadcast_to(h[:, -1:], h.shape))
+    # within the noise scales (joint positions: noise_joint_pos)
+    jp = nominal_params(g1_env).noise_joint_pos
+    assert np.max(np.abs(noisy[:, -1, :29] - clean[:, -1, :29])) <= float(jp) + 1e-6
+
+
+def test_a_fall_in_a_joystick_episode_leaves_the_obstacle_level(g1_env):
+    from shc.envs import curriculum as cur_lib
+
+    cur = g1_env.init_curriculum(2).replace(level=jnp.full(2, 0.5))
+    one, zero = jnp.ones((1, 2)), jnp.zeros((1, 2))
+    metrics = {"success": zero, "collision": zero, "fall": one,
+               "joystick": jnp.array([[1.0, 0.0]])}  # env 0: joystick, env 1: goal episode
+    lv = np.asarray(cur_lib.levels(g1_env.update_curriculum(cur, one, metrics)))
+    cfg = g1_env.cfg.curriculum
+    assert cfg.step_down > 0 and cfg.min_level < 0.5 - cfg.step_down
+    np.testing.assert_allclose(lv, [min(0.5 + cfg.step_timeout, cfg.max_level),
+                                    0.5 - cfg.step_down], atol=1e-6)
 
 
 def test_reset_draws_a_fresh_layout_each_episode(g1_env, g1_fns):

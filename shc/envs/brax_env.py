@@ -10,8 +10,13 @@ shc's protocol (``reset(params, key)``, ``step(params, state, action)``,
 e.g. :class:`shc.envs.toy.ToyEnv`, on which the tests run Brax's wrappers.
 
 Brax treats ``done`` as termination unless ``info['truncation']`` says
-otherwise; its EpisodeWrapper sets that flag for its own time limit. Episodes
-our env ends by time-out or by reaching the goal are reported as ``done`` too.
+otherwise; its EpisodeWrapper sets that flag for its own time limit only (and
+overwrites any the env sets). So give the env a longer ``episode_length`` than the
+wrapper's, or its own time-outs arrive as terminations (``bench.run``'s Brax row
+does); an episode that reaches the goal is a termination to Brax. Brax's
+AutoResetWrapper puts back the first state of the episode, so each env keeps one
+layout and one set of randomized physics for the whole run: a throughput
+benchmark, not the shc training distribution.
 """
 
 from __future__ import annotations

@@ -100,7 +100,9 @@ def sector_observation(p_xy, yaw, vel_xy, dist, closest, o: obs_lib.Obstacles,
                        num_sectors: int = 8, max_range: float = 5.0):
     """Nearest obstacle distance and relative velocity in ``num_sectors`` directions.
 
-    Sector 0 is straight ahead in the robot's heading frame, counter-clockwise.
+    Sector 0 is straight ahead in the robot's heading frame, counter-clockwise. Each
+    obstacle counts in the sector of its closest point only (a long wall ahead shows in
+    sector 0, not in the +-45 degree sectors it also spans).
 
     Returns: f32 [num_sectors, 3]: (distance clipped to max_range, relative
       velocity x, y in the heading frame; zero where the sector is empty).

@@ -310,7 +310,10 @@ class NavEnv:
 
     def update_curriculum(self, cur, done, metrics):
         """Per-env level update from this unroll's episode ends (``done`` [T, B])."""
-        failure = jnp.maximum(metrics["collision"], metrics["fall"])
+        # A fall in an obstacle-free joystick episode is no failure at the obstacle level
+        # (curriculum module doc: those ends count as "any other end").
+        failure = (jnp.maximum(metrics["collision"], metrics["fall"])
+                   * (1.0 - metrics["joystick"]))
 
         def body(c, x):
             return curriculum_lib.update(c, *x, self.cfg.curriculum), None
@@ -456,7 +459,10 @@ class NavEnv:
             lidar_index=jnp.zeros((), jnp.int32),
             lidar_mount=None if self._lidar is None else self._lidar.sample_mount(params.lidar, k_lidar),
         )
-        obs, info, _ = self._observe(params, data, info, jnp.zeros(NU), first=True)
+        # The first frame is observed with noise too (its own key: the six above keep
+        # their draws, so evaluation layouts and joystick commands are unchanged).
+        obs, info, _ = self._observe(params, data, info, jnp.zeros(NU),
+                                     key=jax.random.fold_in(key, 6), first=True)
         metrics = self._zero_metrics()
         return EnvState(data=data, obs=obs, reward=jnp.zeros(()),
                         cost=jnp.zeros((len(self.cost_names),)), done=jnp.zeros(()),
