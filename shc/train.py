@@ -529,9 +529,12 @@ def main(argv):
         raise SystemExit("--workdir is required")
     try:
         train(cfg, flags.FLAGS.workdir, log=lambda s: print(s, flush=True))
-    except ckpt_lib.CheckpointError as e:  # incompatible / unreadable checkpoint to resume
-        raise SystemExit(f"error: {e}") from None
-    except ValueError as e:  # a config the run cannot take (messages name the key)
+    except (ckpt_lib.CheckpointError, ValueError) as e:
+        # an incompatible / unreadable checkpoint to resume or warm start from, or a
+        # config the run cannot take (the messages name the key); SHC_TRACEBACK=1 shows
+        # where it was raised
+        if os.environ.get("SHC_TRACEBACK"):
+            raise
         raise SystemExit(f"error: {e}") from None
 
 
