@@ -630,7 +630,9 @@ def test_approach_acceleration_is_the_raw_or_smoothed_velocity_difference(g1_env
     fns = (jax.jit(jax.vmap(env.reset, in_axes=(None, 0))),
            jax.jit(jax.vmap(env.step, in_axes=(None, 0, 0))))
     vel_s, term_s, xy_s, centre_s = _approach_acceleration_rollout(env, *fns)
-    np.testing.assert_allclose(vel_s, vel, atol=1e-5)  # the same physics: only a_k differs
+    # The same physics, only a_k differs; the two compiled programs round differently,
+    # which the contacts amplify to ~1e-3 m/s within the 6 steps on some layouts.
+    np.testing.assert_allclose(vel_s, vel, atol=2e-3)
     smooth = _expected_approach_acceleration(vel_s, xy_s, centre_s, 0.25, dt)
     np.testing.assert_allclose(term_s, smooth, rtol=1e-3, atol=1e-3)
     assert np.abs(smooth - raw).max() > 0.25  # ... and it does differ

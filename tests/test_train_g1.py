@@ -38,7 +38,7 @@ def test_nav_env_curriculum_moves_each_env_by_its_own_episodes():
     done = jnp.array([[1.0, 1.0, 0.0], [0.0, 0.0, 0.0]])  # [T=2, B=3]
     metrics = {"success": jnp.array([[1.0, 0.0, 0.0], [0.0, 0.0, 0.0]]),
                "collision": jnp.array([[0.0, 1.0, 0.0], [0.0, 0.0, 0.0]]),
-               "fall": jnp.zeros((2, 3))}
+               "fall": jnp.zeros((2, 3)), "joystick": jnp.zeros((2, 3))}
     new = env.update_curriculum(cur, done, metrics)
     np.testing.assert_allclose(new.level, [0.55, 0.4, 0.5], atol=1e-6)
     p = env.apply_curriculum(env.default_params(), new)
