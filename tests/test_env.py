@@ -467,6 +467,47 @@ def test_a_fall_in_a_joystick_episode_leaves_the_obstacle_level(g1_env):
                                     0.5 - cfg.step_down], atol=1e-6)
 
 
+def test_time_out_goal_reach_push_and_command_resampling(g1_env, g1_fns):
+    """The step that reaches episode_length truncates (a time-out, no success); one that
+    ends within goal_radius of the goal truncates as a success; a push kicks the base
+    at every push_interval-th step (not at the first); a joystick command is resampled
+    at every cmd_resample-th step, and kept in between."""
+    reset, step = g1_fns
+    p = nominal_params(g1_env)
+    s = reset(p, jax.random.split(jax.random.PRNGKey(3), 2))
+    a = jnp.zeros((2, 29))
+    full = lambda v, dt=jnp.int32: jnp.full((2,), v, dt)  # noqa: E731
+
+    def at(**kw):
+        return s.replace(info=s.info.replace(**kw))
+
+    far = s.data.qpos[:, :2] + 50.0
+    t = step(p, at(step=full(g1_env.cfg.episode_length - 1), goal=far,
+                   goal_directed=full(True, bool)), a)
+    assert np.all(t.done == 1) and np.all(t.truncated == 1)
+    assert np.all(t.metrics["timeout"] == 1) and np.all(t.metrics["success"] == 0)
+    t = step(p, at(goal=s.data.qpos[:, :2], goal_directed=full(True, bool)), a)
+    assert np.all(t.done == 1) and np.all(t.truncated == 1)
+    assert np.all(t.metrics["success"] == 1) and np.all(t.metrics["timeout"] == 0)
+    t = step(p, at(goal=far, goal_directed=full(True, bool)), a)
+    assert np.all(t.done == 0)
+    # pushes: none at step 0, one at step 3 of push_interval 3
+    pushed = p.replace(push_interval=jnp.array(3), push_vel=jnp.array(1.0))
+    v = {k: np.asarray(step(q, at(step=full(i)), a).data.qvel[:, :2])
+         for k, (q, i) in {"none": (p, 3), "first": (pushed, 0), "push": (pushed, 3),
+                           "between": (pushed, 4)}.items()}
+    np.testing.assert_allclose(v["first"], v["none"], atol=1e-6)
+    np.testing.assert_allclose(v["between"], v["none"], atol=1e-6)
+    assert np.max(np.abs(v["push"] - v["none"])) > 0.05
+    # joystick commands: resampled when (step + 1) % cmd_resample == 0
+    joy = p.replace(cmd_resample=jnp.array(5))
+    cmd0 = np.asarray(s.info.command)
+    kept = step(joy, at(step=full(2), goal_directed=full(False, bool)), a).info.command
+    new = step(joy, at(step=full(4), goal_directed=full(False, bool)), a).info.command
+    np.testing.assert_array_equal(np.asarray(kept), cmd0)
+    assert not np.allclose(np.asarray(new), cmd0)
+
+
 def test_reset_draws_a_fresh_layout_each_episode(g1_env, g1_fns):
     reset, _ = g1_fns
     p = g1_env.default_params()
