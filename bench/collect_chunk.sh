@@ -16,8 +16,27 @@ ls "$F/$R".tgz.* >/dev/null 2>&1 || { echo "no $F/$R.tgz.*: the call sent back n
 mkdir -p .carry training/"$R"/policy
 rm -rf /tmp/collect_"$R" && mkdir -p /tmp/collect_"$R"
 cat "$F/$R".tgz.* | tar xz -C /tmp/collect_"$R"  # check the parts before replacing anything
+# ... and that they hold a complete checkpoint of this run, not older than the one kept
+# (a call that started fresh or restored a broken carry must not replace it; FORCE=1 does)
+latest() { ls "$1" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1 || true; }
+got=$(latest /tmp/collect_"$R"/checkpoints)
+[ -n "$got" ] && [ -f /tmp/collect_"$R"/checkpoints/"$got"/shc_files.json ] \
+  || { echo "error: the returned parts hold no complete checkpoint; nothing replaced" >&2; exit 1; }
+have=$(latest runs/"$R"/checkpoints)
+if [ "${FORCE:-0}" != 1 ] && [ -n "$have" ]; then
+  [ "$got" -ge "$have" ] || { echo "error: returned step $got < kept step $have; nothing" \
+    "replaced (FORCE=1 to take it)" >&2; exit 1; }
+  a=$(head -n 1 runs/"$R"/chunks.jsonl 2>/dev/null || true)
+  b=$(head -n 1 /tmp/collect_"$R"/chunks.jsonl 2>/dev/null || true)
+  [ -z "$a" ] || [ "$a" = "$b" ] || { echo "error: the returned run's first chunk line" \
+    "differs from runs/$R's (another run?); nothing replaced (FORCE=1 to take it)" >&2; exit 1; }
+fi
 rm -f .carry/"$R".tgz.* && cp "$F/$R".tgz.* .carry/ && chmod u+w .carry/"$R".tgz.*
-if [ -f "$F/jaxcache.tgz" ]; then rm -f .carry/jaxcache.tgz; cp "$F/jaxcache.tgz" .carry/; chmod u+w .carry/jaxcache.tgz; fi
+if [ -f "$F/jaxcache.tgz" ] && gzip -t "$F/jaxcache.tgz" 2>/dev/null; then
+  rm -f .carry/jaxcache.tgz; cp "$F/jaxcache.tgz" .carry/; chmod u+w .carry/jaxcache.tgz
+elif [ -f "$F/jaxcache.tgz" ]; then
+  echo "jaxcache.tgz is truncated: .carry/jaxcache.tgz kept" >&2
+fi
 rm -rf runs/"$R" && mkdir -p runs && mv /tmp/collect_"$R" runs/"$R"
 if [ -f "$F/policy_$R.tgz" ]; then  # sent apart
   tar xzf "$F/policy_$R.tgz" -C runs/"$R"
@@ -45,6 +64,10 @@ PY
 n=$(grep -c . training/"$R"/log.jsonl)
 if [ -f "$F/train_$R.log" ]; then
   out=bench/results/$(date -u +%F)_${CARD}_train_${R}_chunk${n}.log
+  i=2  # a call that added no chunk line must not overwrite the last chunk's log
+  while [ -e "$out" ]; do
+    out=bench/results/$(date -u +%F)_${CARD}_train_${R}_chunk${n}_call${i}.log; i=$((i + 1))
+  done
   cp "$F/train_$R.log" "$out" && chmod u+w "$out" && echo "raw log: $out"
 fi
 tail -n 1 training/"$R"/log.jsonl

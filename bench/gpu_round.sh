@@ -18,7 +18,7 @@ source bench/jaxcache.sh
 [ "${JAXCACHE:-0}" = 1 ] && jaxcache_restore
 timeout -k 20 "${RUN_SECS:-420}" python3 -m bench.run --out "$OUT/bench" --envs "${ENVS:-4096}" \
   --only "${ONLY:-floor,env,lidar,policy,train,brax}" --lidar-rays "${RAYS:-4000}" \
-  --train-rays "${TRAIN_RAYS:-0}" --train-variants "${TRAIN_VARIANTS:-}" --split-variants "${SPLIT_VARIANTS:-}" --floor-variants "${FLOOR_VARIANTS:-}" ${PROFILE:+--profile /tmp/profile --profile-rows "$PROFILE"} --steps 10 --repeats 3 2>&1 | grep -v -i warp | tee "$OUT/bench.log"
+  --train-rays "${TRAIN_RAYS:-0}" --train-variants "${TRAIN_VARIANTS:-}" --split-variants "${SPLIT_VARIANTS:-}" --floor-variants "${FLOOR_VARIANTS:-}" ${PROFILE:+--profile /tmp/profile --profile-rows "$PROFILE"} --steps 10 --repeats 3 2>&1 | grep --line-buffered -v -i warp | tee "$OUT/bench.log"
 if [ -n "${PROFILE:-}" ] && [ -d /tmp/profile ]; then  # one trace per row, sent back if small enough
   tar czf /tmp/profile.tgz -C /tmp profile
   size=$(stat -c %s /tmp/profile.tgz)
@@ -28,6 +28,6 @@ fi
 [ "${LIDAR_BENCH:-1}" = 1 ] || { jaxcache_save; exit 0; }
 timeout -k 20 "${LB_SECS:-150}" python3 -m bench.lidar_bench --envs "${LB_ENVS:-4096}" \
   --rays "${LB_RAYS:-4000}" --casters "${LB_CASTERS:-ours_static,ours_sensor_static,mjx,mujoco_lidar}" \
-  --repeats 5 --max-case-seconds 10 --out "$OUT/lidar_bench.json" 2>&1 | grep -v -i warp \
+  --repeats 5 --max-case-seconds 10 --out "$OUT/lidar_bench.json" 2>&1 | grep --line-buffered -v -i warp \
   | tee "$OUT/lidar_bench.log"
 jaxcache_save

@@ -12,9 +12,16 @@
 # from runs/<run> (unpacked from .carry/<run>.tgz.* on a fresh machine; used only when
 # runs/NAME has no checkpoint yet), INIT_FROM=<folder with policy.msgpack> from a policy
 # export, e.g. the committed training/<run>/policy (written with its critics here).
-# EVAL_TRIALS=N runs the evaluation sweep afterwards
-# (EVAL_SCENARIOS, default all; EVAL_JOYSTICK=N adds the gait check; EVAL_NAME labels it).
+# EVAL_TRIALS=N runs the evaluation sweep afterwards, if time is left before the call's
+# 600 s (EVAL_SCENARIOS, default all; EVAL_JOYSTICK=N adds the gait check; EVAL_NAME
+# labels it; PRELUDE_S, default 40: the seconds the prelude took before this script).
+# A run with neither a checkpoint nor INIT_FROM starts fresh only with FRESH=1 (a missing
+# carry must not turn into a new run that collect_chunk.sh would keep). A restore that
+# fails or a trainer that fails (not its SIGTERM stop) ends the call without the final
+# pack, so the mirror's last good parts stay in $OUT, and with the trainer's exit code.
 set -u
+set -o pipefail
+T0=$(date +%s)
 OUT=${OUT:-/tmp/out}
 NAME=${NAME:-p3o_cbf}
 VARIANT=${VARIANT:-$NAME}
@@ -23,7 +30,9 @@ RUN=runs/$NAME
 mkdir -p "$OUT" "$RUN"
 source bench/jaxcache.sh && jaxcache_restore
 if [ ! -d "$RUN/checkpoints" ] && ls .carry/"$NAME".tgz.* >/dev/null 2>&1; then
-  cat .carry/"$NAME".tgz.* | tar xz -C "$RUN" && echo "restored $RUN from .carry"
+  cat .carry/"$NAME".tgz.* | tar xz -C "$RUN" \
+    || { echo "error: restoring $RUN from .carry/$NAME.tgz.* failed (a part missing?)" >&2; exit 3; }
+  echo "restored $RUN from .carry"
 fi
 INIT_ARGS=()
 if [ -n "${INIT_FROM:-}" ] && [ -e "$INIT_FROM/policy.msgpack" ]; then
@@ -31,10 +40,18 @@ if [ -n "${INIT_FROM:-}" ] && [ -e "$INIT_FROM/policy.msgpack" ]; then
 elif [ -n "${INIT_FROM:-}" ]; then  # warm start a new run from another run (staged training)
   if [ ! -d "runs/$INIT_FROM/checkpoints" ]; then
     mkdir -p "runs/$INIT_FROM" && cat .carry/"$INIT_FROM".tgz.* | tar xz -C "runs/$INIT_FROM" \
-      && echo "restored runs/$INIT_FROM from .carry"
+      || { echo "error: restoring runs/$INIT_FROM from .carry failed" >&2; exit 3; }
+    echo "restored runs/$INIT_FROM from .carry"
   fi
   INIT_ARGS=(--config.train.init_from="runs/$INIT_FROM")
 fi
+if [ ! -d "$RUN/checkpoints" ] && [ -z "${INIT_FROM:-}" ] && [ "${FRESH:-0}" != 1 ]; then
+  echo "error: $RUN has no checkpoint (.carry/$NAME.tgz.* not carried?) and no INIT_FROM;" \
+       "set FRESH=1 to start a new run" >&2
+  exit 3
+fi
+# A warm machine's previous export must not come back as this chunk's.
+case "${INIT_FROM:-}" in "$RUN/policy"*) ;; *) rm -rf "$RUN/policy" ;; esac
 # While it trains, each new complete checkpoint (its shc_files.json manifest written) is
 # packed and sent to $OUT as $NAME.tgz.* (with config, TensorBoard and chunk_partial.json,
 # the chunk's line as of that checkpoint), and the JAX cache after the first one: a call
@@ -43,10 +60,14 @@ fi
 send_parts() {  # $1: a folder of $NAME.tgz.* parts; they replace those in $OUT
   local keep f
   keep=$(ls "$1")
+  # copied in full under temporary names in $OUT first, then renamed (atomic within one
+  # folder, and all together: a kill cannot leave a new part beside an old one's set)
+  for f in $keep; do cp "$1/$f" "$OUT/.$f.tmp" || return 1; done
+  for f in $keep; do mv -f "$OUT/.$f.tmp" "$OUT/$f"; done
   for f in "$OUT/$NAME".tgz.*; do  # parts of an earlier, bigger pack
     [ -e "$f" ] && ! grep -qxF "$(basename "$f")" <<<"$keep" && rm -f "$f"
   done
-  mv -f "$1"/* "$OUT/"
+  rm -f "$1"/*
 }
 mirror_pack() {  # $1: checkpoint step; stages beside $RUN, then moves the parts into $OUT
   local st=runs/.mirror_$NAME f
@@ -82,8 +103,15 @@ timeout -s TERM -k 90 "$SECS" python3 -m shc.train --config "configs/g1.py:$VARI
   --config.train.checkpoint_env_state=False --config.train.keep_checkpoints=1 \
   --config.train.export_critics=True \
   --config.train.num_train_steps=100000 --config.train.log_every=5 ${INIT_ARGS[@]+"${INIT_ARGS[@]}"} "$@" 2>&1 \
-  | grep -v -i warp | tee -a "$OUT/train_$NAME.log"
+  | grep --line-buffered -v -i warp | tee -a "$OUT/train_$NAME.log"
+rc=${PIPESTATUS[0]}
 touch /tmp/mirror_stop && wait "$MIRROR_PID"  # the loop ends after its current pack
+if [ "$rc" -ne 0 ] && [ "$rc" -ne 124 ]; then  # 124: timeout's SIGTERM, the normal stop
+  echo "error: the trainer exited with $rc; no final pack (the mirror's parts, if any," \
+       "are the last good checkpoint)" >&2
+  ls -la "$OUT"
+  exit "$rc"
+fi
 # the run folder without its export (committed in training/$NAME/policy, 6.6 MB) keeps
 # .device + .carry (run parts + JAX cache) under the 64 MiB carry; the export comes back apart
 rm -rf "runs/.pack_$NAME" && mkdir -p "runs/.pack_$NAME"  # staged: the mirror's parts
@@ -93,12 +121,17 @@ tar czf - -C "$RUN" --exclude=./policy . | split -b 15m - "runs/.pack_$NAME/$NAM
 [ -f "$RUN/chunks.jsonl" ] && cp "$RUN/chunks.jsonl" "$OUT/chunks_$NAME.jsonl"
 jaxcache_save
 ls -la "$OUT"
-if [ -n "${EVAL_TRIALS:-}" ]; then
+LEFT=$(( 560 - ${PRELUDE_S:-40} - ($(date +%s) - T0) ))  # of the call's 600 s, a margin kept
+EVAL_SECS=${EVAL_SECS:-240}
+[ "$EVAL_SECS" -gt "$LEFT" ] && EVAL_SECS=$LEFT
+if [ -n "${EVAL_TRIALS:-}" ] && [ "$EVAL_SECS" -lt 60 ]; then
+  echo "evaluation skipped: ${LEFT} s left of the call (set a smaller SECS)"
+elif [ -n "${EVAL_TRIALS:-}" ]; then
   t0=$(date +%s)
-  timeout -k 20 "${EVAL_SECS:-240}" python3 -m shc.evaluate --checkpoint "${EVAL_NAME:-P3O-CBF}=$RUN" \
+  timeout -k 20 "$EVAL_SECS" python3 -m shc.evaluate --checkpoint "${EVAL_NAME:-P3O-CBF}=$RUN" \
     --trials "$EVAL_TRIALS" --ablation-runs "${EVAL_ABLATION:-10}" \
     --scenarios "${EVAL_SCENARIOS:-all}" --joystick "${EVAL_JOYSTICK:-0}" --out /tmp/eval_out 2>&1 \
-    | grep -v -i warp | tee "$OUT/eval_$NAME.log"
+    | grep --line-buffered -v -i warp | tee "$OUT/eval_$NAME.log"
   echo "evaluation sweep wall time (compile included): $(( $(date +%s) - t0 )) s" \
     | tee -a "$OUT/eval_$NAME.log"
   tar czf "$OUT/eval_$NAME.tgz" -C /tmp/eval_out .

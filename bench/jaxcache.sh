@@ -17,21 +17,23 @@ jaxcache_restore() {
       && echo "jaxcache: restored $(ls "$JAX_COMPILATION_CACHE_DIR" | wc -l) entries"
   fi
 }
-jaxcache_save() {
-  local f="$OUT/jaxcache.tgz" new sz
+jaxcache_save() {  # written under a temporary name, renamed when complete
+  local f="$OUT/.jaxcache.tgz.tmp" new sz
   new=$(cd "$JAX_COMPILATION_CACHE_DIR" && find . -type f -newer "$JAXCACHE_MARK")
   if [ -z "$new" ]; then
     echo "jaxcache: no new entries (the carried cache served every program)"; return 0
   fi
-  tar czf "$f" -C "$JAX_COMPILATION_CACHE_DIR" . 2>/dev/null || return 0
+  tar czf "$f" -C "$JAX_COMPILATION_CACHE_DIR" . 2>/dev/null || { rm -f "$f"; return 0; }
   sz=$(stat -c %s "$f")
   if [ "$sz" -gt $((15 * 1024 * 1024)) ]; then  # too big with the carried entries: new only
-    (cd "$JAX_COMPILATION_CACHE_DIR" && printf '%s\n' "$new" | tar czf "$f" -T -) || return 0
+    (cd "$JAX_COMPILATION_CACHE_DIR" && printf '%s\n' "$new" | tar czf "$f" -T -) \
+      || { rm -f "$f"; return 0; }
     sz=$(stat -c %s "$f")
   fi
   if [ "$sz" -gt $((15 * 1024 * 1024)) ]; then
     echo "jaxcache: $sz bytes, over one returned file; not sent back"; rm -f "$f"
   else
-    echo "jaxcache: sent back $sz bytes ($(tar tzf "$f" | grep -vc '/$') entries, $(printf '%s\n' "$new" | wc -l) new)"
+    mv -f "$f" "$OUT/jaxcache.tgz"
+    echo "jaxcache: sent back $sz bytes ($(tar tzf "$OUT/jaxcache.tgz" | grep -vc '/$') entries, $(printf '%s\n' "$new" | wc -l) new)"
   fi
 }
