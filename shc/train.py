@@ -339,6 +339,9 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
             log(f"resumed from step {int(state.train_steps)}")
         state = _resumed_learning_rate(state, cfg, log)
         _warn_env_changes(log, resume_changes, "this run's last launch")
+        if str(t.get("init_from", "")):
+            log(f"warning: train.init_from={t.init_from} ignored: this workdir resumes its own "
+                f"checkpoint (init_from, init_continue and init_std_floor act on a new run)")
     else:
         state = learner.init(key)
         log(f"initialized {cfg.get('variant', '')} run: {B} envs x {T} steps, "

@@ -122,6 +122,13 @@ def test_warm_start_copies_matching_parameters_only(setup, tmp_path):
     assert any(x.startswith("parameters and normalizer from") for x in lines), lines
     with open(tmp_path / "stage2" / "chunks.jsonl") as f:
         assert json.loads(f.readline())["init_from"].endswith("checkpoints@2")
+    # launched again, the workdir resumes its own checkpoint and says init_from is ignored
+    with cfg2.unlocked():
+        cfg2.train.num_train_steps = 2
+    lines = []
+    train_lib.train(cfg2, str(tmp_path / "stage2"), log=lines.append)
+    assert any(x.startswith("resumed from step 1") for x in lines), lines
+    assert any("train.init_from=" in x and "ignored" in x for x in lines), lines
 
 
 def test_warm_start_from_a_policy_export(setup, tmp_path):
