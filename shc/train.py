@@ -44,7 +44,6 @@ import json
 import math
 import os
 import signal
-import sys
 import time
 from typing import Any, Callable
 
@@ -570,19 +569,15 @@ def override_error(argv, e: Exception) -> str | None:
 
 def _parse_flags(argv):
     """absl's flag parsing, with a bad ``--config.<key>`` override as a one-line error."""
-    from absl import app, flags
+    from absl import app
 
     try:
-        return flags.FLAGS(argv)
-    except flags.Error as e:  # as absl's own parser: the message and the usage hint
-        print(f"FATAL Flags parsing error: {e}", file=sys.stderr)
-        print("Pass --helpshort or --helpfull to see help on flags.", file=sys.stderr)
-        sys.exit(1)
-    except (KeyError, AttributeError) as e:
+        return app.parse_flags_with_usage(argv)
+    except (KeyError, AttributeError) as e:  # what ml_collections raises for such a key
         msg = override_error(argv, e)
         if msg is None:
             raise
-        raise app.UsageError(msg) from None
+        raise SystemExit(msg) from None
 
 
 if __name__ == "__main__":
@@ -590,7 +585,4 @@ if __name__ == "__main__":
 
     parallel.initialize_distributed()  # before the config file (and anything else) runs
     _define_flags()
-    try:
-        app.run(main, flags_parser=_parse_flags)
-    except app.UsageError as e:
-        raise SystemExit(str(e)) from None
+    app.run(main, flags_parser=_parse_flags)

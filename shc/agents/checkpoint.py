@@ -622,12 +622,21 @@ def _write_export(directory: str, blob: bytes, meta: dict) -> str:
     when its checksum is the blob's (the next write replaces it)."""
     os.makedirs(directory, exist_ok=True)
     meta = dict(meta, crc32=zlib.crc32(blob) & 0xFFFFFFFF)
-    blob_path, meta_path = (os.path.join(directory, n) for n in (POLICY_FILE, POLICY_META))
-    _atomic_write(blob_path + NEXT_SUFFIX, blob)
-    _atomic_write(meta_path + NEXT_SUFFIX, json.dumps(meta, indent=1).encode())
-    os.replace(blob_path + NEXT_SUFFIX, blob_path)
-    os.replace(meta_path + NEXT_SUFFIX, meta_path)
+    replace_together([(os.path.join(directory, POLICY_FILE), blob),
+                      (os.path.join(directory, POLICY_META),
+                       json.dumps(meta, indent=1).encode())])
     return directory
+
+
+def replace_together(files) -> None:
+    """Write each ``(path, data)`` in full as ``path + NEXT_SUFFIX`` (atomically), then
+    rename them over their paths in the given order: a kill leaves every old file, or
+    the renamed new ones beside the old rest with the new rest still staged (a reader
+    of the pair checks that its files agree)."""
+    for path, data in files:
+        _atomic_write(path + NEXT_SUFFIX, data)
+    for path, _ in files:
+        os.replace(path + NEXT_SUFFIX, path)
 
 
 def ship_policy(src: str, dst: str) -> str:

@@ -416,6 +416,7 @@ def describe(meta: Mapping, networks, obs_clip: float, with_robot: bool = True) 
 def export_onnx(checkpoint_dir: str, out_path: str, step: int | None = None,
                 with_robot: bool = True) -> tuple[str, str]:
     """Write ``out_path`` (ONNX) and ``out_path + '.json'``; returns both paths."""
+    from shc.agents import checkpoint as ckpt_lib
     from shc.deploy import meta_path
 
     meta, networks, params, obs_clip = _read_checkpoint(checkpoint_dir, step)
@@ -425,22 +426,12 @@ def export_onnx(checkpoint_dir: str, out_path: str, step: int | None = None,
     out_path = os.fspath(out_path)
     parent = os.path.dirname(os.path.abspath(out_path))
     os.makedirs(parent, exist_ok=True)
-    # Both files are written in full before either replaces its old self (per-process
-    # temporary names). The model carries the description too, and OnnxPolicy refuses a
-    # pair that disagrees, so a kill between the two renames cannot go unnoticed.
+    # Both files are written in full before either replaces its old self; the model
+    # carries the description too, and OnnxPolicy refuses a pair that disagrees, so a
+    # kill between the two renames cannot go unnoticed.
     jpath = meta_path(out_path)
-    tmp_model, tmp_json = (f"{p}.tmp.{os.getpid()}" for p in (out_path, jpath))
-    try:
-        with open(tmp_model, "wb") as f:
-            f.write(model.SerializeToString())
-        with open(tmp_json, "w") as f:
-            json.dump(desc, f, indent=1)
-        os.replace(tmp_model, out_path)
-        os.replace(tmp_json, jpath)
-    finally:
-        for p in (tmp_model, tmp_json):
-            if os.path.exists(p):
-                os.remove(p)
+    ckpt_lib.replace_together([(out_path, model.SerializeToString()),
+                               (jpath, json.dumps(desc, indent=1).encode())])
     return out_path, jpath
 
 
