@@ -471,7 +471,7 @@ def test_time_out_goal_reach_push_and_command_resampling(g1_env, g1_fns):
     """The step that reaches episode_length truncates (a time-out, no success); one that
     ends within goal_radius of the goal truncates as a success; a push kicks the base
     at every push_interval-th step (not at the first); a joystick command is resampled
-    at every cmd_resample-th step, and kept in between."""
+    at every cmd_resample-th step, and kept in between; an interval of 0 means never."""
     reset, step = g1_fns
     p = nominal_params(g1_env)
     s = reset(p, jax.random.split(jax.random.PRNGKey(3), 2))
@@ -493,11 +493,13 @@ def test_time_out_goal_reach_push_and_command_resampling(g1_env, g1_fns):
     assert np.all(t.done == 0)
     # pushes: none at step 0, one at step 3 of push_interval 3
     pushed = p.replace(push_interval=jnp.array(3), push_vel=jnp.array(1.0))
+    never = pushed.replace(push_interval=jnp.array(0))
     v = {k: np.asarray(step(q, at(step=full(i)), a).data.qvel[:, :2])
          for k, (q, i) in {"none": (p, 3), "first": (pushed, 0), "push": (pushed, 3),
-                           "between": (pushed, 4)}.items()}
+                           "between": (pushed, 4), "never": (never, 3)}.items()}
     np.testing.assert_allclose(v["first"], v["none"], atol=1e-6)
     np.testing.assert_allclose(v["between"], v["none"], atol=1e-6)
+    np.testing.assert_allclose(v["never"], v["none"], atol=1e-6)
     assert np.max(np.abs(v["push"] - v["none"])) > 0.05
     # joystick commands: resampled when (step + 1) % cmd_resample == 0
     joy = p.replace(cmd_resample=jnp.array(5))
@@ -506,6 +508,10 @@ def test_time_out_goal_reach_push_and_command_resampling(g1_env, g1_fns):
     new = step(joy, at(step=full(4), goal_directed=full(False, bool)), a).info.command
     np.testing.assert_array_equal(np.asarray(kept), cmd0)
     assert not np.allclose(np.asarray(new), cmd0)
+    fixed = p.replace(cmd_resample=jnp.array(0))
+    for i in (0, 4):
+        same = step(fixed, at(step=full(i), goal_directed=full(False, bool)), a).info.command
+        np.testing.assert_array_equal(np.asarray(same), cmd0)
 
 
 def test_reset_draws_a_fresh_layout_each_episode(g1_env, g1_fns):

@@ -106,7 +106,8 @@ class EnvParams:
     kp_scale: jax.Array = struct.field(default_factory=lambda: jnp.array([0.9, 1.1]))
     kd_scale: jax.Array = struct.field(default_factory=lambda: jnp.array([0.9, 1.1]))
     init_qpos_noise: jax.Array = struct.field(default_factory=lambda: jnp.array(0.05))
-    push_interval: jax.Array = struct.field(default_factory=lambda: jnp.array(250))  # steps
+    # steps between pushes; <= 0: no pushes
+    push_interval: jax.Array = struct.field(default_factory=lambda: jnp.array(250))
     push_vel: jax.Array = struct.field(default_factory=lambda: jnp.array(0.5))  # m/s
     noise_level: jax.Array = struct.field(default_factory=lambda: jnp.array(1.0))
     noise_joint_pos: jax.Array = struct.field(default_factory=lambda: jnp.array(0.03))
@@ -120,7 +121,8 @@ class EnvParams:
     cmd_lin_y: jax.Array = struct.field(default_factory=lambda: jnp.array([-0.5, 0.5]))
     cmd_yaw: jax.Array = struct.field(default_factory=lambda: jnp.array([-1.0, 1.0]))
     cmd_zero_prob: jax.Array = struct.field(default_factory=lambda: jnp.array(0.1))
-    cmd_resample: jax.Array = struct.field(default_factory=lambda: jnp.array(250))  # steps
+    # steps between joystick resamples; <= 0: the reset's command is kept
+    cmd_resample: jax.Array = struct.field(default_factory=lambda: jnp.array(250))
     goal_speed: jax.Array = struct.field(default_factory=lambda: jnp.array([0.5, 1.0]))
     difficulty: jax.Array = struct.field(default_factory=lambda: jnp.array(1.0))
     lidar: object = None  # shc.lidar sensor params (when enabled)
@@ -483,9 +485,11 @@ class NavEnv:
         rng, k_push, k_cmd, k_obs = _split_step_key(info.rng)
         mx = self._model(info.sys)
         data = state.data
-        # Pushes: a random horizontal base velocity kick every push_interval steps.
+        # Pushes: a random horizontal base velocity kick every push_interval steps (none
+        # when push_interval <= 0; jnp.mod(x, 0) is 0, which would push every step).
         push = jax.random.uniform(k_push, (2,), minval=-1.0, maxval=1.0) * params.push_vel
-        do_push = (info.step > 0) & (jnp.mod(info.step, params.push_interval) == 0)
+        do_push = ((info.step > 0) & (params.push_interval > 0)
+                   & (jnp.mod(info.step, jnp.maximum(params.push_interval, 1)) == 0))
         data = data.replace(qvel=data.qvel.at[:2].add(jnp.where(do_push, push, 0.0)))
         # Obstacles move (constant-velocity agents), mirrored into the mocap bodies.
         obst = obs_lib.advance(info.obstacles, self.cfg.ctrl_dt)
@@ -508,7 +512,8 @@ class NavEnv:
         yaw = _yaw(new_data.qpos[3:7])
         joy = cmd_lib.sample_joystick(k_cmd, params.cmd_lin_x, params.cmd_lin_y,
                                       params.cmd_yaw, params.cmd_zero_prob)
-        resample = jnp.mod(info.step + 1, params.cmd_resample) == 0
+        resample = ((params.cmd_resample > 0)
+                    & (jnp.mod(info.step + 1, jnp.maximum(params.cmd_resample, 1)) == 0))
         joy = jnp.where(resample, joy, info.command)
         gcmd = cmd_lib.goal_command(pos_xy, yaw, info.goal, info.goal_speed)
         command = jnp.where(info.goal_directed, gcmd, joy)
