@@ -300,6 +300,18 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
     if not main_proc:
         log = lambda s: None  # noqa: E731 - process 0 reports for everyone
     workdir = os.path.abspath(workdir)
+    # the warm-start flags, checked before anything is compiled or written
+    init_continue = bool(t.get("init_continue", False))
+    if init_continue and not str(t.get("init_from", "")):
+        raise ValueError("train.init_continue=True needs train.init_from (the run to continue)")
+    std_floor = float(t.get("init_std_floor", 0.0))
+    if std_floor < 0:
+        raise ValueError(f"train.init_std_floor must be >= 0 (0: off), got {std_floor}")
+    if std_floor and not str(t.get("init_from", "")):
+        raise ValueError("train.init_std_floor needs train.init_from (the policy whose action "
+                         "std it raises)")
+    if str(t.get("init_from", "")) and not os.path.isdir(str(t.init_from)):
+        raise ckpt_lib.CheckpointError(f"train.init_from={str(t.init_from)!r}: no such folder")
     # what a resumed run's env config changes against its previous launch (said below)
     resume_changes = (env_config_changes(workdir, cfg.env) if main_proc and os.path.isfile(
         os.path.join(workdir, "config.json")) else [])
@@ -317,15 +329,6 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
                                  include_env_state=bool(t.checkpoint_env_state))
     key = jax.random.PRNGKey(int(t.seed))
     init_from = ""  # "<source checkpoints>@<step>" when a new run warm-starts
-    init_continue = bool(t.get("init_continue", False))
-    if init_continue and not str(t.get("init_from", "")):
-        raise ValueError("train.init_continue=True needs train.init_from (the run to continue)")
-    std_floor = float(t.get("init_std_floor", 0.0))
-    if std_floor < 0:
-        raise ValueError(f"train.init_std_floor must be >= 0 (0: off), got {std_floor}")
-    if std_floor and not str(t.get("init_from", "")):
-        raise ValueError("train.init_std_floor needs train.init_from (the policy whose action "
-                         "std it raises)")
     if ckpt.latest_step() is not None:
         template = jax.eval_shape(learner.init, key)
         state = ckpt.restore(template, cfg, learner.spec, shardings=learner.state_shardings)

@@ -117,6 +117,13 @@ def test_warm_start_copies_matching_parameters_only(setup, tmp_path):
         cfg2.train.init_from = str(tmp_path / "stage1")
         cfg2.train.num_train_steps = 1
         cfg2.train.export_policy = False
+    with cfg2.unlocked():  # a mistyped source is refused before anything is written
+        cfg2.train.init_from = str(tmp_path / "stage1_typo")
+    with pytest.raises(CheckpointError, match="stage1_typo.*no such folder"):
+        train_lib.train(cfg2, str(tmp_path / "stage2"), log=lambda s: None)
+    assert not (tmp_path / "stage2").exists()
+    with cfg2.unlocked():
+        cfg2.train.init_from = str(tmp_path / "stage1")
     lines = []
     train_lib.train(cfg2, str(tmp_path / "stage2"), log=lines.append)
     assert any(x.startswith("parameters and normalizer from") for x in lines), lines
