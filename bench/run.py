@@ -477,14 +477,14 @@ def main(argv=None):
     try:
         import mujoco
         meta["mujoco"] = mujoco.__version__
-        # The device's copy of the tree can carry a stale .git: the caller may name the
-        # commit it sent (SHC_COMMIT=<sha> written out on the workstation; a $(git rev-parse)
-        # in the command would run against the stale .git). Without SHC_COMMIT, commit_id
-        # flags such a tree as <sha>+dirty.
-        from shc.train import commit_id
-        meta["commit"] = commit_id()
     except Exception:  # noqa: BLE001
         pass
+    # The device's copy of the tree can carry a stale .git: the caller may name the
+    # commit it sent (SHC_COMMIT=<sha> written out on the workstation; a $(git rev-parse)
+    # in the command would run against the stale .git). Without SHC_COMMIT, commit_id
+    # flags such a tree as <sha>+dirty; a malformed SHC_COMMIT is an error.
+    from shc.train import commit_id
+    meta["commit"] = commit_id()
     rows = []
 
     def add(row):  # bench.json is rewritten after every row: a killed run keeps its rows

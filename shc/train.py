@@ -43,6 +43,7 @@ import importlib
 import json
 import math
 import os
+import re
 import signal
 import time
 from typing import Any, Callable
@@ -124,9 +125,14 @@ def commit_id(cwd: str | None = None) -> str:
     """The commit being run: ``SHC_COMMIT`` (set by the device scripts: a copied tree's
     .git can be stale), else ``git rev-parse`` of the repository holding ``cwd`` (default:
     this package) with ``+dirty`` appended when tracked files differ from that commit
-    (uncommitted edits, or a stale .git under a newer tree), else ""."""
+    (uncommitted edits, or a stale .git under a newer tree), else "". Raises ValueError
+    when ``SHC_COMMIT`` is set but is no commit id (7-40 hex digits, optionally
+    ``+dirty``): a literal ``$(git rev-parse HEAD)`` or a typo would be recorded as-is."""
     if os.environ.get("SHC_COMMIT"):
-        return os.environ["SHC_COMMIT"]
+        sha = os.environ["SHC_COMMIT"].strip()
+        if not re.fullmatch(r"[0-9a-f]{7,40}(\+dirty)?", sha):
+            raise ValueError(f"SHC_COMMIT={sha!r} is not a commit id (7-40 hex digits)")
+        return sha
     import subprocess
 
     cwd = cwd or os.path.dirname(os.path.abspath(__file__))
@@ -300,6 +306,7 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
     if not main_proc:
         log = lambda s: None  # noqa: E731 - process 0 reports for everyone
     workdir = os.path.abspath(workdir)
+    commit = commit_id() if main_proc else ""  # a malformed SHC_COMMIT fails here
     # the warm-start flags, checked before anything is compiled or written
     init_continue = bool(t.get("init_continue", False))
     if init_continue and not str(t.get("init_from", "")):
@@ -398,7 +405,6 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
     t_start = time.time()
     first_step_s, sps_windows, last_m = None, [], {}
     partial_path = os.path.join(workdir, CHUNK_PARTIAL)
-    commit = commit_id() if main_proc else ""
 
     def chunk(end_step: int, *, stopped_by_signal: bool, killed: bool) -> dict:
         """This chunk's line of ``chunks.jsonl`` as of ``end_step``."""

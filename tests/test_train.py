@@ -971,6 +971,10 @@ def test_commit_id_flags_a_tree_that_differs_from_its_commit(tmp_path, monkeypat
     assert commit_id(str(tmp_path)) == sha
     monkeypatch.setenv("SHC_COMMIT", "abc1234")
     assert commit_id(str(tmp_path)) == "abc1234"
+    for bad in ("$(git rev-parse HEAD)", "HEAD", "abc12", "6b69748g"):
+        monkeypatch.setenv("SHC_COMMIT", bad)
+        with pytest.raises(ValueError, match="not a commit id"):
+            commit_id(str(tmp_path))
 
 
 def test_a_refused_or_killed_launch_keeps_the_runs_record(tmp_path, monkeypatch):
