@@ -160,22 +160,90 @@ def test_sector_observation():
         active=jnp.array([True, True]))
     dist, _, closest = geometry.segment_distance(jnp.zeros(2), jnp.asarray(0.0),
                                                  jnp.asarray(1.3), o)
-    s = geometry.sector_observation(jnp.zeros(2), jnp.asarray(0.0), jnp.zeros(2), dist,
+    z0, z1 = jnp.asarray(0.0), jnp.asarray(1.3)
+    s = geometry.sector_observation(jnp.zeros(2), z0, z1, jnp.asarray(0.0), jnp.zeros(2), dist,
                                     closest, o)
     np.testing.assert_allclose(s[0], [1.5, -1.0, 0.0], atol=1e-5)  # ahead, approaching
     np.testing.assert_allclose(s[6], [2.5, 0.0, 0.0], atol=1e-5)  # to the right (-y)
     assert np.all(np.asarray(s[[1, 2, 3, 4, 5, 7], 0]) == 5.0)
     # Rotating the robot by +90 degrees moves the obstacle ahead to the right sector.
-    s = geometry.sector_observation(jnp.zeros(2), jnp.asarray(np.pi / 2), jnp.zeros(2), dist,
-                                    closest, o)
+    s = geometry.sector_observation(jnp.zeros(2), z0, z1, jnp.asarray(np.pi / 2), jnp.zeros(2),
+                                    dist, closest, o)
     np.testing.assert_allclose(s[6, 0], 1.5, atol=1e-5)
     np.testing.assert_allclose(s[4, 0], 2.5, atol=1e-5)
     # Walking along its heading (+y) at 0.5 m/s: velocities relative to the robot, in
     # its heading frame (x ahead, y left).
-    s = geometry.sector_observation(jnp.zeros(2), jnp.asarray(np.pi / 2),
+    s = geometry.sector_observation(jnp.zeros(2), z0, z1, jnp.asarray(np.pi / 2),
                                     jnp.array([0.0, 0.5]), dist, closest, o)
     np.testing.assert_allclose(s[6], [1.5, -0.5, 1.0], atol=1e-5)  # world (-1, -0.5)
     np.testing.assert_allclose(s[4], [2.5, -0.5, 0.0], atol=1e-5)  # static, behind
+
+
+def _obstacle_points(kind, pos, yaw, size, h=0.01):
+    """Points filling one obstacle's volume on a grid of spacing ~h (test reference)."""
+    def axis(half):
+        return np.linspace(-half, half, max(int(np.ceil(2 * half / h)) + 1, 2))
+    if kind == obs_lib.BOX:
+        x, y, z = np.meshgrid(axis(size[0]), axis(size[1]), axis(size[2]), indexing="ij")
+        c, s = np.cos(yaw), np.sin(yaw)
+        local = np.stack([x.ravel(), y.ravel(), z.ravel()], -1)
+        return pos + local @ np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]])
+    r = size[0]
+    hz = 0.0 if kind == obs_lib.SPHERE else size[1]
+    x, y, z = np.meshgrid(axis(r), axis(r), axis(hz + (0 if kind == obs_lib.CYLINDER else r)),
+                          indexing="ij")
+    p = np.stack([x.ravel(), y.ravel(), z.ravel()], -1)
+    if kind == obs_lib.CYLINDER:
+        keep = np.hypot(p[:, 0], p[:, 1]) <= r
+    else:  # capsule / sphere: within r of the core segment z in [-hz, hz]
+        dz = np.maximum(np.abs(p[:, 2]) - hz, 0.0)
+        keep = np.hypot(np.hypot(p[:, 0], p[:, 1]), dz) <= r
+    return pos + p[keep]
+
+
+def test_sector_observation_is_the_nearest_point_in_each_wedge():
+    """Against brute force over points filling each obstacle: per 45-degree wedge of
+    bearings, the smallest distance from the robot's axis to an obstacle point in it.
+    A wall ahead spans three sectors (its closest point lies in one only); a sphere
+    above the head, a suspended capsule, a pillar and a rotated box are seen in theirs."""
+    kinds = (obs_lib.BOX, obs_lib.BOX, obs_lib.CYLINDER, obs_lib.CAPSULE, obs_lib.SPHERE)
+    o = obs_lib.empty(kinds).replace(
+        pos=jnp.array([[1.4, 0.2, 0.9], [-1.2, -1.0, 0.5], [-0.3, 1.6, 0.6],
+                       [-1.5, 0.9, 1.6], [-0.1, -1.1, 1.75]]),
+        yaw=jnp.array([0.25, 0.7, 0.0, 0.0, 0.0]),
+        size=jnp.array([[0.1, 2.0, 0.9], [0.4, 0.15, 0.5], [0.25, 0.6, 0.0],
+                        [0.15, 0.3, 0.0], [0.3, 0.0, 0.0]]),
+        vel=jnp.array([[0.0, 0.3, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0],
+                       [0.5, 0.0, 0.0], [0.0, 0.0, 0.0]]),
+        active=jnp.ones(5, bool))
+    p_xy, z0, z1, yaw = np.array([0.1, -0.05]), 0.0, 1.3, 0.1
+    dist, _, closest = geometry.segment_distance(jnp.asarray(p_xy), jnp.asarray(z0),
+                                                 jnp.asarray(z1), o)
+    got = np.asarray(geometry.sector_observation(
+        jnp.asarray(p_xy), jnp.asarray(z0), jnp.asarray(z1), jnp.asarray(yaw), jnp.zeros(2),
+        dist, closest, o, max_range=5.0))
+    width = 2 * np.pi / 8
+    ref, owner = np.full(8, np.inf), np.full(8, -1)
+    for k in range(5):
+        pts = _obstacle_points(kinds[k], np.asarray(o.pos[k]), float(o.yaw[k]),
+                               np.asarray(o.size[k]))
+        rel = pts[:, :2] - p_xy
+        gap = np.maximum(np.maximum(z0 - pts[:, 2], pts[:, 2] - z1), 0.0)
+        d = np.hypot(np.linalg.norm(rel, axis=1), gap)
+        sec = np.floor(np.mod(np.arctan2(rel[:, 1], rel[:, 0]) - yaw + width / 2, 2 * np.pi)
+                       / width).astype(int) % 8
+        for j in range(8):
+            if np.any(sec == j) and d[sec == j].min() < ref[j]:
+                ref[j], owner[j] = d[sec == j].min(), k
+    ref = np.minimum(ref, 5.0)
+    np.testing.assert_allclose(got[:, 0], ref, atol=0.015)  # the grid spacing
+    assert owner[0] == owner[1] == owner[7] == 0, owner  # the wall spans three sectors
+    assert np.all(ref < 5.0)
+    c, s = np.cos(yaw), np.sin(yaw)
+    for j in range(8):  # the nearest obstacle's velocity, in the heading frame
+        v = np.asarray(o.vel[owner[j], :2])
+        np.testing.assert_allclose(got[j, 1:], [c * v[0] + s * v[1], -s * v[0] + c * v[1]],
+                                   atol=1e-6)
 
 
 def test_segment_segment_distance_against_mujoco():

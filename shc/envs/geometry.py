@@ -96,16 +96,77 @@ def point_distance_normal(points: jax.Array, o: obs_lib.Obstacles):
     return jax.vmap(lambda p: segment_distance(p[:2], p[2], p[2], o)[:2])(points)
 
 
-def sector_observation(p_xy, yaw, vel_xy, dist, closest, o: obs_lib.Obstacles,
+def half_plane_distance(p_xy, z0, z1, u, o: obs_lib.Obstacles):
+    """Distance from the vertical segment (``p_xy``, z in [z0, z1]) to each obstacle's
+    part in the vertical half-plane leaving it in horizontal direction ``u``.
+
+    The half-plane holds the points ``(p_xy + s u, z)``, ``s >= 0``. An obstacle's
+    cross-section there is exact for every kind: a box or cylinder gives the interval
+    ``[s_in, s_out] x [bottom, top]`` (ray against the rectangle / disc footprint), so
+    the distance is ``sqrt(s_in^2 + gap_z^2)``; a capsule or sphere gives its core segment
+    at ``s_c`` (the core's projection on ``u``) thickened by ``r' = sqrt(r^2 - e^2)``
+    (``e``: the core's distance from the plane), so ``sqrt(s_c^2 + gap_z^2) - r'``
+    (the chord at ``s = 0`` when ``s_c < 0``).
+
+    Args:
+      p_xy: f32 [2]; z0, z1: f32 [] (z0 <= z1); u: f32 [2] unit direction (world).
+      o: layout with K slots.
+    Returns: f32 [K]: the distance, ``inf`` where the half-plane misses the obstacle
+      or the slot is inactive.
+    """
+    rect, r_disc, hz, r_round = _shape_terms(o)
+    is_box = o.kind == obs_lib.BOX
+    c, s = jnp.cos(o.yaw), jnp.sin(o.yaw)
+    d = p_xy[None, :] - o.pos[:, :2]
+    q = jnp.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], -1)  # [K, 2]
+    ul = jnp.stack([c * u[0] + s * u[1], -s * u[0] + c * u[1]], -1)  # [K, 2]
+    top, bot = o.pos[:, 2] + hz, o.pos[:, 2] - hz
+    gap_z = jnp.maximum(jnp.maximum(z0 - top, bot - z1), 0.0)
+    # Box: the ray p + s u (s >= 0) against the rectangle |x| <= rect (slab test).
+    small = jnp.abs(ul) < 1e-9
+    inv = 1.0 / jnp.where(small, 1.0, ul)
+    t1, t2 = (-rect - q) * inv, (rect - q) * inv
+    inside_slab = jnp.abs(q) <= rect
+    lo = jnp.where(small, jnp.where(inside_slab, -jnp.inf, jnp.inf), jnp.minimum(t1, t2))
+    hi = jnp.where(small, jnp.where(inside_slab, jnp.inf, -jnp.inf), jnp.maximum(t1, t2))
+    s_in = jnp.maximum(jnp.max(lo, axis=-1), 0.0)
+    box_hit = s_in <= jnp.min(hi, axis=-1)
+    box_d = jnp.sqrt(s_in ** 2 + gap_z ** 2)
+    # Discs: the core's projection s_c on u and its distance e from the plane.
+    s_c = -jnp.sum(q * ul, axis=-1)
+    e = jnp.abs(q[:, 0] * ul[:, 1] - q[:, 1] * ul[:, 0])
+    half = jnp.sqrt(jnp.maximum(r_disc ** 2 - e ** 2, 0.0))  # cylinder chord half-length
+    cyl_hit = (e <= r_disc) & (s_c + half >= 0.0)
+    cyl_d = jnp.sqrt(jnp.maximum(s_c - half, 0.0) ** 2 + gap_z ** 2)
+    r_sec = jnp.sqrt(jnp.maximum(r_round ** 2 - e ** 2, 0.0))  # rounded cross-section radius
+    chord = jnp.sqrt(jnp.maximum(r_sec ** 2 - s_c ** 2, 0.0))  # its extent at s = 0
+    gap_chord = jnp.maximum(jnp.maximum(z0 - (top + chord), (bot - chord) - z1), 0.0)
+    round_hit = (e <= r_round) & (s_c + r_sec >= 0.0)
+    round_d = jnp.where(s_c >= 0.0, jnp.sqrt(s_c ** 2 + gap_z ** 2) - r_sec, gap_chord)
+    is_round = r_round > 0.0
+    hit = jnp.where(is_box, box_hit, jnp.where(is_round, round_hit, cyl_hit)) & o.active
+    dist = jnp.where(is_box, box_d, jnp.where(is_round, round_d, cyl_d))
+    return jnp.where(hit, dist, jnp.inf)
+
+
+def sector_observation(p_xy, z0, z1, yaw, vel_xy, dist, closest, o: obs_lib.Obstacles,
                        num_sectors: int = 8, max_range: float = 5.0):
     """Nearest obstacle distance and relative velocity in ``num_sectors`` directions.
 
-    Sector 0 is straight ahead in the robot's heading frame, counter-clockwise. Each
-    obstacle counts in the sector of its closest point only (a long wall ahead shows in
-    sector 0, not in the +-45 degree sectors it also spans).
+    Sector ``j`` is the wedge of bearings within half a sector width of ``yaw + j *
+    width`` (sector 0 straight ahead, counter-clockwise), extended vertically. Its
+    distance is that from the robot's axis (``p_xy``, z in [z0, z1]; the same axis as
+    ``dist``) to the nearest obstacle point in the wedge: an obstacle whose closest point
+    lies in the wedge counts with ``dist``; any other obstacle that reaches into the
+    wedge is nearest on one of the wedge's two boundary half-planes
+    (:func:`half_plane_distance`), since the obstacles and the wedge are convex. A long
+    wall ahead therefore also shows in the +-45 degree sectors it spans.
 
+    Args:
+      dist, closest: :func:`segment_distance` of the same axis and layout ([K], [K, 3]).
     Returns: f32 [num_sectors, 3]: (distance clipped to max_range, relative
-      velocity x, y in the heading frame; zero where the sector is empty).
+      velocity x, y in the heading frame of the obstacle that is nearest in the
+      sector; max_range and zero velocity where no obstacle is within max_range).
     """
     rel = closest[:, :2] - p_xy[None]
     bearing = jnp.arctan2(rel[:, 1], rel[:, 0]) - yaw
@@ -114,6 +175,11 @@ def sector_observation(p_xy, yaw, vel_xy, dist, closest, o: obs_lib.Obstacles,
     sector = jnp.clip(sector, 0, num_sectors - 1)
     in_sec = (sector[:, None] == jnp.arange(num_sectors)[None]) & o.active[:, None]
     d = jnp.where(in_sec, dist[:, None], jnp.inf)  # [K, S]
+    # Boundary j lies between sectors j and j + 1 (bearing yaw + (j + 1/2) width).
+    ang = yaw + (jnp.arange(num_sectors) + 0.5) * width
+    u = jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1)  # [S, 2]
+    edge = jax.vmap(lambda uj: half_plane_distance(p_xy, z0, z1, uj, o), out_axes=1)(u)
+    d = jnp.minimum(d, jnp.minimum(edge, jnp.roll(edge, 1, axis=1)))  # [K, S]
     idx = jnp.argmin(d, axis=0)
     dmin = jnp.min(d, axis=0)
     has = jnp.isfinite(dmin) & (dmin < max_range)

@@ -597,7 +597,8 @@ class NavEnv:
         rel_vel = v_world - jnp.where(o.active[idx], o.vel[idx], 0.0)
         d_human = jnp.min(jnp.where(o.human & o.active, dist, geometry.FAR))
         yaw = _yaw(qpos[3:7])
-        sectors = geometry.sector_observation(qpos[:2], yaw, v_world[:2], dist, closest, o,
+        sectors = geometry.sector_observation(qpos[:2], jnp.asarray(z0), jnp.asarray(z1), yaw,
+                                              v_world[:2], dist, closest, o,
                                               max_range=self.cfg.sector_range)
         seg_a, seg_b = self._robot_segments(data)
         link_force, collision = self._link_contacts(seg_a, seg_b, o)
