@@ -308,11 +308,20 @@ def bench_split(n, rays, repeats, variants=(), variant="p3o_cbf", add=None):
     return rows
 
 
-def bench_policy(n, rays, steps, repeats, variant="p3o_cbf"):
-    """The actor-critic forward pass alone (normalizer, point encoder, GRU, MLP heads),
-    ``steps`` calls scanned, on random observations of the env's spec."""
+def policy_loop(n, rays, steps, variant="p3o_cbf"):
+    """The jitted loop that :func:`bench_policy` times and its arguments.
+
+    ``steps`` actor-critic forward passes (normalizer, point encoder, GRU, MLP heads)
+    in one ``lax.scan``, on random observations of the env's spec. Each step's
+    observation depends on the previous step's outputs (a vanishing offset), and every
+    output (actor and critics) feeds the next: with a fixed observation XLA hoists the
+    work that depends on it alone (the whole MLP policy, or the point encoder) out of
+    the loop and drops the unused heads, so the rate grew with ``steps`` (rows measured
+    before 2026-12-18 over-state it).
+    Returns: (run, (params, obs, carry))."""
     from shc.agents import learner as learner_lib
     from shc.train import make_env as make_config_env
+    jnp = jax.numpy
     cfg = _train_config(variant, n, rays)
     env = make_config_env(cfg.env)
     lr = learner_lib.make_learner(env, cfg)
@@ -323,7 +332,7 @@ def bench_policy(n, rays, steps, repeats, variant="p3o_cbf"):
     obs = {}
     for name, (shape, dtype) in spec.items():
         k, sub = jax.random.split(k)
-        if jax.numpy.dtype(dtype) == jax.numpy.bool_:
+        if jnp.dtype(dtype) == jnp.bool_:
             obs[name] = jax.random.bernoulli(sub, 0.7, (n, *shape))
         else:
             obs[name] = jax.random.normal(sub, (n, *shape), dtype)
@@ -331,13 +340,24 @@ def bench_policy(n, rays, steps, repeats, variant="p3o_cbf"):
 
     @jax.jit
     def run(params, obs, carry):
-        def body(c, _):
-            out, c = nets.apply_step(params, obs, c, jax.numpy.zeros((n,)))
-            return c, out["mean"][0, 0]
-        return jax.lax.scan(body, carry, None, length=steps)
+        def body(state, _):
+            c, acc = state
+            # 1e-30 * acc is ~0 but a data dependency: nothing can be hoisted
+            x = {k: v + (1e-30 * acc).astype(v.dtype) if jnp.issubdtype(v.dtype, jnp.floating)
+                 else v for k, v in obs.items()}
+            out, c = nets.apply_step(params, x, c, jnp.zeros((n,)))
+            acc = sum(jnp.mean(v.astype(jnp.float32)) for v in jax.tree.leaves(out))
+            return (c, acc), acc
+        return jax.lax.scan(body, (carry, jnp.zeros(())), None, length=steps)
 
+    return run, (params, obs, carry)
+
+
+def bench_policy(n, rays, steps, repeats, variant="p3o_cbf"):
+    """The actor-critic forward pass alone: :func:`policy_loop`, timed."""
+    run, args = policy_loop(n, rays, steps, variant)
     label = f"policy forward, LiDAR {rays or 0} rays"
-    c, t, mem = _time(run, (params, obs, carry), repeats, f"{label} {n}")
+    c, t, mem = _time(run, args, repeats, f"{label} {n}")
     return _row(label, n, steps, c, t, mem, extra=dict(variant=variant))
 
 

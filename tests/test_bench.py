@@ -6,6 +6,7 @@ that every row is produced with a positive, finite throughput and the JSON is wr
 
 import json
 import math
+import re
 
 import pytest
 
@@ -40,6 +41,45 @@ def test_bench_tiny_rows(tmp_path):
                              "policy_forward_LiDAR_64_rays_4"])
     for d in (tmp_path / "prof").iterdir():
         assert list(d.rglob("*.trace.json.gz")), d
+
+
+def _hlo_dots(text):
+    """(dot/convolution ops in the module, those reachable from a while loop's body)."""
+    comps, cur = {}, None
+    for line in text.splitlines():
+        m = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
+        if m and not line.startswith(" "):
+            cur = m.group(1)
+            comps[cur] = []
+        elif cur is not None:
+            comps[cur].append(line)
+    is_dot = re.compile(r"\b(dot|convolution)\(")
+
+    def reach(name, seen):
+        if name in seen or name not in comps:
+            return 0
+        seen.add(name)
+        n = 0
+        for ln in comps[name]:
+            n += bool(is_dot.search(ln))
+            for callee in re.findall(r"(?:calls|to_apply|body|condition|branch_computations)"
+                                     r"=\{?%?([\w.\-]+)", ln):
+                n += reach(callee, seen)
+        return n
+
+    total = sum(bool(is_dot.search(ln)) for v in comps.values() for ln in v)
+    seen = set()
+    inside = sum(reach(b, seen) for b in re.findall(r"while\(.*?body=%?([\w.\-]+)", text))
+    return total, inside
+
+
+def test_policy_forward_row_times_every_step():
+    """The policy row's scanned passes cannot be hoisted out of the loop: every matrix
+    product of the compiled program (actor and critics) runs inside the while body
+    (with a fixed observation, all of the MLP policy's ran once, before the loop)."""
+    run, args = bench_run.policy_loop(4, 0, 3, variant="toy")
+    total, inside = _hlo_dots(run.lower(*args).compile().as_text())
+    assert total > 0 and inside == total, (total, inside)
 
 
 def test_bench_rejects_unknown_item(tmp_path):
