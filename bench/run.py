@@ -471,6 +471,8 @@ def main(argv=None):
                     help="CPU smoke: 4 envs, 2 steps, 1 repeat, 64 rays (options left at their "
                          "defaults); split rows on the smoke config")
     a = ap.parse_args(argv)
+    if a.steps < 1 or a.repeats < 1:
+        ap.error(f"--steps and --repeats must be >= 1 (got {a.steps}, {a.repeats})")
     if a.tiny:
         tiny = dict(envs="4", steps=2, repeats=1, lidar_rays="64", train_rays="0,64")
         for k, v in tiny.items():
@@ -509,8 +511,10 @@ def main(argv=None):
 
     def add(row):  # bench.json is rewritten after every row: a killed run keeps its rows
         rows.append(row)
-        with open(os.path.join(a.out, "bench.json"), "w") as f:
+        path = os.path.join(a.out, "bench.json")
+        with open(path + ".tmp", "w") as f:  # replaced whole: a kill mid-write loses nothing
             json.dump(dict(meta=meta, rows=rows), f, indent=1)
+        os.replace(path + ".tmp", path)
 
     base = make_env(None)
     lidar_envs = {}
@@ -530,8 +534,8 @@ def main(argv=None):
                     lidar_envs[r] = make_env(r)
                 add(_guard(f"env step, LiDAR {r} rays", n, bench_env, lidar_envs[r], n,
                            a.steps, a.repeats, f"env step, LiDAR {r} rays"))
-        if "policy" in only:
-            for r in sorted({0, *[int(x) for x in a.lidar_rays.split(",")]}):
+        if "policy" in only:  # the train config's policy, as --train-rays says
+            for r in [int(x) for x in a.train_rays.split(",")]:
                 add(_guard(f"policy forward LiDAR {r}", n, bench_policy, n, r,
                            a.steps, a.repeats, variant))
         if "train" in only:
@@ -554,6 +558,11 @@ def main(argv=None):
     for r in rows:
         print(f"| {r['name']} | {r['num_envs']} | {r['compile_s']} | "
               f"{r['env_steps_per_s']:,.0f} | {r.get('xla_mem_gib')} | {r['peak_mem_gib']} |")
+    failed = [r["name"] for r in rows if "error" in r]
+    if failed:
+        print(f"{len(failed)} of {len(rows)} rows failed (their 'error' in bench.json): "
+              f"{', '.join(failed)}")
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

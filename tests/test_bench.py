@@ -92,6 +92,26 @@ def test_bench_rejects_unknown_item(tmp_path):
                         "--out", str(tmp_path)])
     with pytest.raises(ValueError, match="'toy' .the toy env. has no ray-cast LiDAR"):
         bench_run._train_config("toy", 4, 64)
+    with pytest.raises(SystemExit):  # argparse's error: --repeats 0 has no median
+        bench_run.main(["--tiny", "--only", "floor", "--repeats", "0", "--out", str(tmp_path)])
+    assert not (tmp_path / "bench.json").exists()
+
+
+def test_bench_policy_rows_follow_train_rays(tmp_path):
+    """The policy rows are the training config's policy: --train-rays picks them (the
+    toy variant with --train-rays 0 ran a LiDAR row from --lidar-rays, an error row)."""
+    rc = bench_run.main(["--only", "policy", "--variant", "toy", "--train-rays", "0",
+                         "--envs", "4", "--steps", "2", "--repeats", "1", "--out", str(tmp_path)])
+    assert rc == 0
+    rows = json.loads((tmp_path / "bench.json").read_text())["rows"]
+    assert [r["name"] for r in rows] == ["policy forward, LiDAR 0 rays"]
+    assert "error" not in rows[0] and rows[0]["env_steps_per_s"] > 0
+    assert not (tmp_path / "bench.json.tmp").exists()
+    # a row that fails is recorded with its error, and the exit status says so
+    rc = bench_run.main(["--only", "policy", "--variant", "toy", "--train-rays", "0",
+                         "--envs", "2", "--steps", "2", "--repeats", "1", "--out", str(tmp_path)])
+    rows = json.loads((tmp_path / "bench.json").read_text())["rows"]
+    assert rc == 1 and "divisible" in rows[0]["error"]
 
 
 def test_train_variant_overrides_parse_and_apply():
