@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import platform
 import statistics
 import sys
@@ -154,6 +155,10 @@ def _sensor_fn(static_types=None):
   return fn
 
 
+CASTERS = ("ours", "ours_static", "ours_scan", "ours_sensor", "ours_sensor_static", "mjx",
+           "mujoco_lidar")
+
+
 class _Casters:
   """Builds (fn, args) for a caster at a given scene / ray set; raises with a reason if n/a."""
 
@@ -232,7 +237,7 @@ def main(argv=None):
   ap.add_argument("--tiny", action="store_true", help="small CPU-friendly sizes")
   ap.add_argument("--envs", type=str, default=None, help="comma list, default 1,1024,4096")
   ap.add_argument("--rays", type=str, default=None, help="comma list, default 1000,4000,20000")
-  ap.add_argument("--casters", type=str, default="ours,ours_static,ours_scan,ours_sensor,ours_sensor_static,mjx,mujoco_lidar")
+  ap.add_argument("--casters", type=str, default=",".join(CASTERS))
   ap.add_argument("--repeats", type=int, default=None, help="timed calls per case (default 10, tiny 3)")
   ap.add_argument("--max-case-seconds", type=float, default=30.0, help="stop repeating a case after this")
   ap.add_argument("--out", type=str, default="lidar_bench.json")
@@ -242,12 +247,37 @@ def main(argv=None):
   rays = [int(x) for x in (args.rays or ("100,400" if args.tiny else "1000,4000,20000")).split(",")]
   repeats = args.repeats or (3 if args.tiny else 10)
   casters = [c.strip() for c in args.casters.split(",") if c.strip()]
+  unknown = sorted(set(casters) - set(CASTERS))
+  if unknown:
+    ap.error(f"unknown --casters {unknown}; known: {list(CASTERS)}")
+  if repeats < 1 or min(envs) < 1 or min(rays) < 1:
+    ap.error("--repeats, --envs and --rays must be >= 1")
 
   dev = jax.devices()[0]
   _log(f"# lidar bench: backend={jax.default_backend()} device={dev.device_kind} jax={jax.__version__}")
   _log(f"# envs={envs} rays={rays} casters={casters} repeats={repeats}")
 
   table = lidar.load_mid360_table()
+  if max(rays) > len(table):  # table[:r] would cast fewer rays than the rate counts
+    ap.error(f"--rays {max(rays)} exceeds the Mid-360 table's {len(table)} rows")
+  notes = {
+      "mjx": "mjx.ray has no cylinder: its scene uses capsules in place of the 4 cylinders",
+      "scene": f"{N_OBST} obstacles (4 sphere, 4 capsule, 4 cylinder, 4 box) + ground plane, per-env poses",
+  }
+
+  def write(results):  # after every case, replaced whole: a killed run keeps its cases
+    out = dict(
+        device=dict(backend=jax.default_backend(), kind=dev.device_kind, platform=platform.platform()),
+        versions=dict(jax=jax.__version__, python=sys.version.split()[0]),
+        config=dict(envs=envs, rays=rays, repeats=repeats, casters=casters, tiny=args.tiny),
+        notes=notes,
+        results=results,
+    )
+    with open(args.out + ".tmp", "w") as f:
+      json.dump(out, f, indent=2)
+    os.replace(args.out + ".tmp", args.out)
+    return out
+
   builder = _Casters()
   results = []
   unavailable = {}
@@ -264,6 +294,7 @@ def main(argv=None):
         if name in unavailable:
           rec.update(status="n/a", note=unavailable[name])
           results.append(rec)
+          write(results)
           continue
         _log(f"... {name:13s} envs={e:5d} rays={r:6d}")
         try:
@@ -273,6 +304,7 @@ def main(argv=None):
           unavailable[name] = reason
           rec.update(status="n/a", note=reason)
           results.append(rec)
+          write(results)
           _log(f"    n/a: {reason}")
           continue
         try:
@@ -290,11 +322,7 @@ def main(argv=None):
         finally:
           fargs = fn = None
         results.append(rec)
-
-  notes = {
-      "mjx": "mjx.ray has no cylinder: its scene uses capsules in place of the 4 cylinders",
-      "scene": f"{N_OBST} obstacles (4 sphere, 4 capsule, 4 cylinder, 4 box) + ground plane, per-env poses",
-  }
+        write(results)
   _log("")
   _log("| caster | envs | rays/env | compile (s) | median step (ms) | Mrays/s | note |")
   _log("|---|---:|---:|---:|---:|---:|---|")
@@ -308,15 +336,7 @@ def main(argv=None):
   for k, v in notes.items():
     _log(f"- {k}: {v}")
 
-  out = dict(
-      device=dict(backend=jax.default_backend(), kind=dev.device_kind, platform=platform.platform()),
-      versions=dict(jax=jax.__version__, python=sys.version.split()[0]),
-      config=dict(envs=envs, rays=rays, repeats=repeats, casters=casters, tiny=args.tiny),
-      notes=notes,
-      results=results,
-  )
-  with open(args.out, "w") as f:
-    json.dump(out, f, indent=2)
+  out = write(results)
   _log(f"# wrote {args.out}")
   return out
 

@@ -386,3 +386,31 @@ def test_toy_staged_reinit_keeps_the_layer_at_the_reference_state():
     assert not np.allclose(x @ k + b, x @ old["actor"]["hidden_0"]["kernel"]
                            + old["actor"]["hidden_0"]["bias"])
     assert new["log_std"] is old["log_std"] and new["actor"]["out"] is old["actor"]["out"]
+
+
+def test_lidar_bench_writes_each_case_and_refuses_unknown_casters(tmp_path, monkeypatch):
+    """bench.lidar_bench (README: --tiny runs on a CPU): a misspelt caster is an error, not
+    an 'n/a' row; the JSON holds every case timed so far, so a run killed at its time cap
+    keeps them."""
+    from bench import lidar_bench
+
+    out = str(tmp_path / "lb.json")
+    with pytest.raises(SystemExit):
+        lidar_bench.main(["--tiny", "--casters", "ours_statc,ours_static", "--out", out])
+    with pytest.raises(SystemExit):
+        lidar_bench.main(["--tiny", "--rays", "900000", "--casters", "ours", "--out", out])
+    real, calls = lidar_bench._time_case, []
+
+    def killed_on_the_second(*a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # what the timeout's SIGTERM/SIGKILL stands for here
+        return real(*a, **k)
+
+    monkeypatch.setattr(lidar_bench, "_time_case", killed_on_the_second)
+    with pytest.raises(KeyboardInterrupt):
+        lidar_bench.main(["--tiny", "--envs", "1", "--rays", "50,100", "--casters", "ours_static",
+                          "--repeats", "1", "--out", out])
+    res = json.loads(open(out).read())["results"]
+    assert [(r["caster"], r["rays"], r["status"]) for r in res] == [("ours_static", 50, "ok")]
+    assert res[0]["rays_per_s"] > 0
