@@ -109,6 +109,28 @@ def sampling_policy_fn(networks, obs_clip: float):
     return policy
 
 
+def clip_shares(body, comfort, on, near, only_positive: bool) -> dict:
+    """How often the env's clip of the reward at 0 acts.
+
+    Args (all [envs, T]): ``body`` the scaled sum of the clipped terms, ``comfort`` its
+      comfort terms' part, ``on`` the alive steps, ``near`` those within comfort_range
+      of an obstacle; ``only_positive`` whether the env clips at all (else every share
+      is 0: nothing is clipped).
+    Returns: {"all": share of alive steps clipped, "near": share of near steps clipped,
+      "near_share": share of alive steps that are near, "near_without_comfort": share of
+      near steps the clip would still zero if the comfort terms were added after it (as
+      termination is)}; NaN where a share has no steps.
+    """
+    body, on, near = np.asarray(body), np.asarray(on, bool), np.asarray(near, bool)
+    neg = (body < 0) & only_positive
+    neg_rest = ((body - np.asarray(comfort)) < 0) & only_positive
+    return {"all": float(neg[on].mean()) if on.any() else float("nan"),
+            "near": float(neg[near].mean()) if near.any() else float("nan"),
+            "near_share": float(near.sum() / max(on.sum(), 1)),
+            "near_without_comfort": (float(neg_rest[near].mean()) if near.any()
+                                     else float("nan"))}
+
+
 def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
               level: float | None = None, sample: bool = False,
               std_floor: float = 0.0, env_overrides: dict | None = None) -> dict:
@@ -202,16 +224,8 @@ def breakdown(checkpoint: str, envs: int = 4, steps: int = 200, seed: int = 1,
     if err > 1e-4:  # the terms logged are not what the env summed
         raise RuntimeError(f"the logged terms rebuild the env's reward only to {err:.3g}")
     near = on & (np.asarray(rec["d_obs"]) < settings.comfort_range)
-    neg = np.asarray(body) < 0
-    # ... and how many of those near steps the clip would still zero if the comfort terms
-    # were added after it (as termination is): the sum without them negative
     comfort = scaled_sum(lambda n: n in rewards_lib.COMFORT)
-    neg_rest = (np.asarray(body) - comfort) < 0
-    clipped = {"all": float(neg[on].mean()) if on.any() else float("nan"),
-               "near": float(neg[near].mean()) if near.any() else float("nan"),
-               "near_share": float(near.sum() / max(on.sum(), 1)),
-               "near_without_comfort": (float(neg_rest[near].mean()) if near.any()
-                                        else float("nan"))}
+    clipped = clip_shares(body, comfort, on, near, bool(settings.only_positive))
     return {"alive_steps": alive.sum(1).astype(int).tolist(),
             "falls": np.asarray(rec["fall"]).sum(1).astype(int).tolist(),
             "collisions": np.asarray(rec["collision"]).sum(1).astype(int).tolist(),

@@ -8,6 +8,7 @@ import json
 import math
 import re
 
+import numpy as np
 import pytest
 
 from bench import run as bench_run
@@ -198,6 +199,21 @@ def test_reward_breakdown_of_the_committed_policy():
         assert math.isclose(out["reward"], unclipped, rel_tol=1e-4, abs_tol=1e-6)
 
 
+def test_reward_breakdown_clip_shares_by_hand():
+    """The clip statistics, counted by hand; with reward.only_positive=False the env
+    clips nothing, so every share is 0 (they counted negative sums regardless)."""
+    from bench import reward_breakdown
+
+    body = np.array([[-1.0, 2.0, -0.5, 3.0]])
+    comfort = np.array([[-2.0, 0.0, -0.1, 0.0]])  # step 0 is negative only by comfort
+    on = np.array([[1, 1, 1, 0]], bool)  # the last step is after the episode's end
+    near = np.array([[1, 0, 1, 0]], bool)
+    c = reward_breakdown.clip_shares(body, comfort, on, near, True)
+    assert c == {"all": 2 / 3, "near": 1.0, "near_share": 2 / 3, "near_without_comfort": 0.5}
+    c = reward_breakdown.clip_shares(body, comfort, on, near, False)
+    assert c == {"all": 0.0, "near": 0.0, "near_share": 2 / 3, "near_without_comfort": 0.0}
+
+
 def test_reward_breakdown_rejects_a_level_outside_the_curriculum():
     from bench import reward_breakdown
 
@@ -233,7 +249,6 @@ def test_sampling_policy_draws_around_the_mean_with_the_floored_std():
     # of one observation the noise's mean is ~0 and its std per action what it should be.
     import jax
     import jax.numpy as jnp
-    import numpy as np
 
     from bench import reward_breakdown
     from configs import g1 as g1_configs
@@ -274,7 +289,6 @@ def test_lidar_sensitivity_counterfactual_is_exact():
     # (same rays, pose and noise key), and at step 0 both copies read the same scan.
     import os
 
-    import numpy as np
 
     from bench import lidar_sensitivity
 
@@ -328,7 +342,6 @@ def test_toy_staged_probe_and_arms():
     # GRU state move when its LiDAR points are masked, and the action std it reports is
     # the network's initial one, exp(init_log_std).
     import jax
-    import numpy as np
 
     from bench import toy_staged
     from shc.agents import learner as learner_lib
@@ -359,7 +372,6 @@ def test_toy_staged_reinit_keeps_the_layer_at_the_reference_state():
     # reinit_gru_rows: the GRU-state rows of the actor's first layer become the fresh
     # ones, the proprio rows stay, and at GRU state h_ref the layer's pre-activation is
     # the old one for any proprio input (checked against a hand-written affine map).
-    import numpy as np
 
     from bench import toy_staged
 
