@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
@@ -40,13 +41,7 @@ def outcome(m: dict) -> str:
 def mjx_trials(results: dict, policy: str | None, scenario: str, n: int) -> list[dict]:
     """The first ``n`` MJX trials of ``scenario`` from an ``shc.evaluate`` results JSON."""
     res = results["results"]
-    if policy is None:
-        if len(res) != 1:
-            raise ValueError(f"the results hold {len(res)} policies ({', '.join(res)}); "
-                             "name one with --policy-name")
-        policy = next(iter(res))
-    if policy not in res:
-        raise ValueError(f"no policy {policy!r} in the results (has: {', '.join(res)})")
+    policy = policy_name(results, policy)
     if scenario not in res[policy]:
         raise ValueError(f"the MJX results have no {scenario!r} trials for {policy}")
     trials = res[policy][scenario]["trials"]
@@ -56,9 +51,41 @@ def mjx_trials(results: dict, policy: str | None, scenario: str, n: int) -> list
     return trials[:n]
 
 
+def policy_name(results: dict, policy: str | None) -> str:
+    """The policy's name in an ``shc.evaluate`` results JSON (the only one by default)."""
+    res = results["results"]
+    if policy is None:
+        if len(res) != 1:
+            raise ValueError(f"the results hold {len(res)} policies ({', '.join(res)}); "
+                             "name one with --policy-name")
+        return next(iter(res))
+    if policy not in res:
+        raise ValueError(f"no policy {policy!r} in the results (has: {', '.join(res)})")
+    return policy
+
+
+def check_source(results: dict, policy: str, checkpoint: str) -> None:
+    """Refuses to pair the MJX trials of one policy with another checkpoint."""
+    src = results.get("policies", {}).get(policy, {}).get("source")
+    if src is None:
+        return  # results written before the source was recorded
+    if os.path.realpath(src) != os.path.realpath(checkpoint):
+        raise ValueError(f"the MJX results' {policy} is {src!r}, not --checkpoint "
+                         f"{checkpoint!r} (paths as evaluate saw them, from this folder)")
+
+
+def episode_seconds(results: dict, scenario: str) -> float | None:
+    """The MJX evaluation's episode limit of ``scenario`` (``--max-steps``), in seconds;
+    None when the results do not record it (the scenario's own limit)."""
+    st = results["settings"]
+    steps = (st.get("max_steps") or {}).get(scenario)
+    return None if steps is None else int(steps) * float(st["ctrl_dt"])
+
+
 def run(onnx_path: str, scenarios, trials: int, seed: int, goal_speed: float,
-        log=print) -> dict:
-    """{scenario: [C-MuJoCo metrics of trial i]} for i < ``trials``."""
+        log=print, seconds: dict | None = None) -> dict:
+    """{scenario: [C-MuJoCo metrics of trial i]} for i < ``trials``; ``seconds``:
+    {scenario: episode limit} (default: the scenario's own)."""
     from shc.deploy import mujoco_runner as mr
     from shc.deploy.policy import OnnxPolicy
 
@@ -70,7 +97,7 @@ def run(onnx_path: str, scenarios, trials: int, seed: int, goal_speed: float,
         for i in range(trials):
             r = mr.MujocoRunner(policy, name, seed, goal_speed=goal_speed, lidar_noise=False,
                                 trial=i)
-            rows.append(r.run()["metrics"])
+            rows.append(r.run(seconds=(seconds or {}).get(name))["metrics"])
         out[name] = rows
         log(f"[sim2sim] {name}: {trials} C-MuJoCo trials in {time.time() - t0:.1f} s")
     return out
@@ -108,17 +135,25 @@ def main(argv=None) -> dict:
         results = json.load(fh)
     st = results["settings"]
     names = [s for s in a.scenarios.split(",") if s]
-    mjx = {n: mjx_trials(results, a.policy_name, n, a.trials) for n in names}
+    try:
+        pname = policy_name(results, a.policy_name)
+        check_source(results, pname, a.checkpoint)
+        mjx = {n: mjx_trials(results, pname, n, a.trials) for n in names}
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    seconds = {n: episode_seconds(results, n) for n in names}
     log = lambda s: print(s, file=sys.stderr)  # noqa: E731
     from bench.sim2sim_grid import export_checked
 
     with tempfile.TemporaryDirectory() as tmp:
         onnx_path, err = export_checked(a.checkpoint, tmp)
-        muj = run(onnx_path, names, a.trials, int(st["seed"]), float(st["goal_speed"]), log)
+        muj = run(onnx_path, names, a.trials, int(st["seed"]), float(st["goal_speed"]), log,
+                  seconds={n: v for n, v in seconds.items() if v is not None})
     md = markdown(mjx, muj)
     print(md)
     res = {"checkpoint": a.checkpoint, "mjx_results": a.mjx_results, "seed": st["seed"],
-           "goal_speed": st["goal_speed"], "trials": a.trials, "export_error": err,
+           "goal_speed": st["goal_speed"], "trials": a.trials, "episode_s": seconds,
+           "export_error": err,
            "mjx": mjx, "mujoco": muj, "markdown": md}
     if a.out:
         with open(a.out, "w") as fh:

@@ -646,6 +646,19 @@ def test_sim2sim_scenarios(g1_untrained):
     assert "Outcomes agree in 2 of 2 trials" in md
     with pytest.raises(ValueError, match="exactly one outcome"):
         s2s.outcome({"success": True, "fall": True})
+    # the MJX evaluation's --max-steps limit is the C-MuJoCo episode's too (a 5-step MJX
+    # time-out was compared with a full-length episode)
+    settings = {"max_steps": {"suspended": 5}, "ctrl_dt": 0.02}
+    assert s2s.episode_seconds({"settings": settings}, "suspended") == pytest.approx(0.1)
+    assert s2s.episode_seconds({"settings": {"ctrl_dt": 0.02}}, "suspended") is None
+    short = s2s.run(g1_untrained, ["suspended"], 1, seed=0, goal_speed=0.8,
+                    log=lambda s: None, seconds={"suspended": 0.1})
+    assert short["suspended"][0]["episode_time"] <= 0.1 + 1e-9
+    # MJX trials of another checkpoint are refused
+    fake["policies"] = {"P": {"source": "training/p3o_cbf/policy"}}
+    s2s.check_source(fake, "P", "training/p3o_cbf/policy/")
+    with pytest.raises(ValueError, match="not --checkpoint 'training/locomotion/policy'"):
+        s2s.check_source(fake, "P", "training/locomotion/policy")
 
 
 def test_runner_rejects_toy_policy(tmp_path):
