@@ -441,13 +441,14 @@ def _guard(name, n, fn, *args):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", required=True)
-    ap.add_argument("--envs", default="1024,4096,8192")
+    ap.add_argument("--envs", default=None, help="comma list (default 1024,4096,8192)")
     ap.add_argument("--only", default="floor,env,lidar")
-    ap.add_argument("--steps", type=int, default=10)
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--lidar-rays", default="1000,4000")
-    ap.add_argument("--train-rays", default="0,4000",
-                    help="LiDAR rays for the train / policy rows (0: no LiDAR, MLP policy)")
+    ap.add_argument("--steps", type=int, default=None, help="control steps per call (10)")
+    ap.add_argument("--repeats", type=int, default=None, help="timed calls per row (3)")
+    ap.add_argument("--lidar-rays", default=None, help="env LiDAR rows (1000,4000)")
+    ap.add_argument("--train-rays", default=None,
+                    help="LiDAR rays for the train / policy rows (0: no LiDAR, MLP policy; "
+                         "default 0,4000)")
     ap.add_argument("--train-variants", default="",
                     help="extra train rows: 'name:key=value,...;name2:...' (dotted config "
                          "keys), e.g. 'epochs1:agent.num_epochs=1;drop:agent.timeout_bootstrap=drop'")
@@ -468,16 +469,19 @@ def main(argv=None):
                          "p3o_cbf; the split rows of --tiny: smoke); 'toy' runs them on the "
                          "toy env (no LiDAR: --train-rays 0)")
     ap.add_argument("--tiny", action="store_true",
-                    help="CPU smoke: 4 envs, 2 steps, 1 repeat, 64 rays (options left at their "
-                         "defaults); split rows on the smoke config")
+                    help="CPU smoke: 4 envs, 2 steps, 1 repeat, 64 rays (for the options not "
+                         "given); split rows on the smoke config")
     a = ap.parse_args(argv)
+    # defaults, or --tiny's for the options not given
+    defaults = dict(envs="1024,4096,8192", steps=10, repeats=3, lidar_rays="1000,4000",
+                    train_rays="0,4000")
+    if a.tiny:
+        defaults.update(envs="4", steps=2, repeats=1, lidar_rays="64", train_rays="0,64")
+    for k, v in defaults.items():
+        if getattr(a, k) is None:
+            setattr(a, k, v)
     if a.steps < 1 or a.repeats < 1:
         ap.error(f"--steps and --repeats must be >= 1 (got {a.steps}, {a.repeats})")
-    if a.tiny:
-        tiny = dict(envs="4", steps=2, repeats=1, lidar_rays="64", train_rays="0,64")
-        for k, v in tiny.items():
-            if getattr(a, k) == ap.get_default(k):
-                setattr(a, k, v)
     global PROFILE_DIR, PROFILE_ROWS
     PROFILE_DIR = a.profile or None
     PROFILE_ROWS = a.profile_rows

@@ -135,9 +135,9 @@ def main(argv=None) -> dict:
                                  description=__doc__.split("\n\n")[0])
     ap.add_argument("--checkpoint", required=True,
                     help="[NAME=]run folder, checkpoints folder or policy export")
-    ap.add_argument("--vx", default="-0.6,-0.3,0,0.5,1.0")
-    ap.add_argument("--vy", default="-0.4,0,0.4")
-    ap.add_argument("--yaw", default="0")
+    ap.add_argument("--vx", default=None, help="grid values (default -0.6,-0.3,0,0.5,1.0)")
+    ap.add_argument("--vy", default=None, help="grid values (default -0.4,0,0.4)")
+    ap.add_argument("--yaw", default=None, help="grid values (default 0)")
     ap.add_argument("--joystick", type=int, default=0,
                     help="N > 0: instead of the grid, the gait check's N joystick episodes "
                          "(shc.evaluate --joystick N), their MJX commands replayed in C MuJoCo")
@@ -152,6 +152,13 @@ def main(argv=None) -> dict:
 
     if a.joystick < 0:
         raise evaluate.ArgumentError(f"--joystick must be >= 0, got {a.joystick}")
+    grid = {k: getattr(a, k) for k in ("vx", "vy", "yaw")}
+    if a.joystick and any(v is not None for v in grid.values()):
+        given = ", ".join(f"--{k}" for k, v in grid.items() if v is not None)
+        raise evaluate.ArgumentError(f"{given}: the grid's values, not used with --joystick "
+                                     "(its commands are the gait check's)")
+    grid = {k: v if v is not None else d for (k, v), d in
+            zip(grid.items(), ("-0.6,-0.3,0,0.5,1.0", "-0.4,0,0.4", "0"))}
     seconds = a.seconds if a.seconds is not None else (
         scen.JOYSTICK_TIME_S if a.joystick else 10.0)
     if not seconds > 0:
@@ -165,9 +172,9 @@ def main(argv=None) -> dict:
         if a.joystick:
             mjx, cmds = mjx_joystick(policy, a.joystick, a.seed, seconds, log=log)
         else:
-            cmds = command_grid.grid_commands(command_grid._floats(a.vx),
-                                              command_grid._floats(a.vy),
-                                              command_grid._floats(a.yaw))
+            cmds = command_grid.grid_commands(command_grid._floats(grid["vx"]),
+                                              command_grid._floats(grid["vy"]),
+                                              command_grid._floats(grid["yaw"]))
             mjx = command_grid.run_grid(policy, cmds, seconds, a.seed, log=log)
         muj = run_mujoco(onnx_path, cmds, seconds, a.seed, a.iterations, a.ls_iterations,
                          log=log)

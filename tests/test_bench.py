@@ -113,6 +113,12 @@ def test_bench_policy_rows_follow_train_rays(tmp_path):
                          "--envs", "2", "--steps", "2", "--repeats", "1", "--out", str(tmp_path)])
     rows = json.loads((tmp_path / "bench.json").read_text())["rows"]
     assert rc == 1 and "divisible" in rows[0]["error"]
+    # --tiny sets only the options not given, also one given at its usual default
+    bench_run.main(["--tiny", "--only", "policy", "--variant", "toy", "--train-rays", "0",
+                    "--steps", "10", "--out", str(tmp_path)])
+    data = json.loads((tmp_path / "bench.json").read_text())
+    assert data["meta"]["steps_per_call"] == 10 and data["meta"]["repeats"] == 1
+    assert [r["num_envs"] for r in data["rows"]] == [4]
 
 
 def test_train_variant_overrides_parse_and_apply():

@@ -623,6 +623,10 @@ def test_sim2sim_joystick_replay(g1_untrained):
     md = sim2sim_grid.markdown_joystick(fake, m, 0.4)
     assert "| 0 | fell at 0.2 s |" in md
     assert f"Falls: MJX 1 of 2, C MuJoCo {int(np.sum(m['fall']))} of 2" in md
+    from shc.evaluate import ArgumentError  # grid values with --joystick: not ignored
+    with pytest.raises(ArgumentError, match="--vx, --yaw: the grid's values"):
+        sim2sim_grid.main(["--checkpoint", "unused", "--joystick", "3", "--vx", "0.5",
+                           "--yaw", "0"])
 
 
 def test_sim2sim_scenarios(g1_untrained):
