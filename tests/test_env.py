@@ -693,6 +693,36 @@ def test_walking_into_an_obstacle_terminates(g1_env, g1_fns):
     assert float(t.metrics["cost/distance"][0]) == 1.0
 
 
+def test_cbf_cost_of_a_pillar_moving_at_a_standing_robot(g1_env, g1_fns):
+    """The env's LDCBF cost uses the velocity relative to the obstacle: a round pillar
+    1 m from each robot, static for env 0 and coming at 1 m/s for env 1. By hand from
+    the stepped state (cylinder: D = |xy - c| - r, eta = (xy - c) / |xy - c|):
+    max(0, -(gamma (D - D_min) / dt + eta . (v - v_o)))."""
+    reset, step = g1_fns
+    p = nominal_params(g1_env)
+    s = reset(p, jax.random.split(jax.random.PRNGKey(8), 2))
+    o = s.info.obstacles
+    assert int(o.kind[0, 12]) == obs_lib.CYLINDER
+    r = float(o.size[0, 12, 0])
+    centre = s.data.qpos[:, :2] + jnp.array([1.0 + r, 0.0])
+    pos = o.pos.at[:, 12].set(jnp.concatenate([centre, jnp.full((2, 1), 0.8)], -1))
+    vel = jnp.zeros_like(o.vel).at[1, 12].set(jnp.array([-1.0, 0.0, 0.0]))
+    active = jnp.zeros_like(o.active).at[:, 12].set(True)
+    s = s.replace(info=s.info.replace(obstacles=o.replace(
+        pos=pos, active=active, vel=vel, size=o.size.at[:, 12].set(o.size[0, 12]))))
+    t = step(p, s, jnp.zeros((2, 29)))
+    st = g1_env.reward_settings
+    cost = np.asarray(t.cost[:, g1_env.cost_names.index("cbf")], np.float64)
+    c = np.asarray(t.info.obstacles.pos[:, 12, :2], np.float64)  # moved 2 cm for env 1
+    rel = np.asarray(t.data.qpos[:, :2], np.float64) - c
+    d = np.linalg.norm(rel, axis=1) - r
+    eta = rel / np.linalg.norm(rel, axis=1, keepdims=True)
+    u = np.asarray(t.data.qvel[:, :2], np.float64) - np.asarray(vel[:, 12, :2])
+    g = st.cbf_gamma * (d - st.cbf_d_min) / st.ctrl_dt + np.sum(eta * u, axis=1)
+    np.testing.assert_allclose(cost, np.maximum(0.0, -g), atol=2e-3)
+    assert cost[0] == 0.0 and cost[1] > 0.4  # static: safe; approaching at 1 m/s: not
+
+
 def _approach_acceleration_rollout(env, reset, step, steps=6):
     """A round pillar 1.0 m ahead of each robot (inside comfort_range), small random
     actions: the world velocities [steps + 1, envs, 3] (reset first), the logged
