@@ -22,8 +22,10 @@ Planners (:data:`PLANNERS`):
   positions; then a velocity-obstacle /
   discrete-CBF filter: for every obstacle, the relative velocity along its normal
   must satisfy ``(v - v_obs) . eta >= -cbf_gamma (D_obs - safe_distance)``
-  (projected in turn, 3 passes); speed is capped at ``max_speed`` and the change
-  of velocity at ``max_accel``.
+  (projected in turn, 3 passes). The velocity before the filter is capped at
+  ``max_speed`` and its change at ``max_accel``; the filter comes last (safety
+  first), so where a constraint needs it (inside ``safe_distance``, or an obstacle
+  coming faster) its result exceeds those caps.
 
 Kinematic episode rules (:func:`kinematic_rollout`): the robot is a vertical
 cylinder of radius ``body_radius`` around its axis, so a *collision* is
@@ -105,7 +107,7 @@ def _repulsion(cfg, pos, v_att, o, axis_z, side):
     sgn = jnp.where(ambiguous, held, jnp.where(goal_side >= 0.0, 1.0, -1.0))
     new_side = jnp.where((dist < cfg.influence) & ambiguous, sgn,
                          jnp.where(dist > cfg.influence + cfg.side_memory, 0.0, side))
-    rep = jnp.sum(w[:, None] * (n_xy + cfg.vortex * sgn[:, None] * tang), 0)
+    rep = w[:, None] * (n_xy + cfg.vortex * sgn[:, None] * tang)  # [K, 2] per slot
     return rep, dist, n_xy, new_side
 
 
@@ -126,10 +128,12 @@ def plan_velocity(planner: str, cfg, pos, yaw, vel, goal, o: obs_lib.Obstacles, 
     rep_now, dist, n_xy, memory_now = _repulsion(cfg, pos, v_att, o, axis_z, memory)
     rep_pred, _, _, _ = _repulsion(cfg, pos, v_att, obs_lib.advance(o, cfg.horizon), axis_z,
                                    memory)
-    moving = jnp.any(o.active & (jnp.linalg.norm(o.vel, axis=-1) > 1e-3))
-    rep = rep_now + jnp.where(moving, rep_pred, 0.0)
+    # the look-ahead counts for the moving slots only (a static one is where it is now)
+    moving = o.active & (jnp.linalg.norm(o.vel, axis=-1) > 1e-3)
+    rep = jnp.sum(rep_now, 0) + jnp.sum(jnp.where(moving[:, None], rep_pred, 0.0), 0)
     v_nom = _clip_norm(v_att + rep, cfg.max_speed)
     v = vel + _clip_norm(v_nom - vel, cfg.max_accel * dt)
+    v = _clip_norm(v, cfg.max_speed)
     # Velocity-obstacle / discrete CBF filter, obstacle by obstacle.
     v_obs = jnp.where(o.active[:, None], o.vel[:, :2], 0.0)
     relevant = dist < cfg.influence
@@ -141,8 +145,7 @@ def plan_velocity(planner: str, cfg, pos, yaw, vel, goal, o: obs_lib.Obstacles, 
         have = jnp.dot(v - v_obs[k], n_xy[k])
         return v + jnp.where(relevant[k] & (have < need[k]), need[k] - have, 0.0) * n_xy[k]
 
-    v = jax.lax.fori_loop(0, cfg.filter_passes * num, project, v)
-    v = _clip_norm(v, cfg.max_speed)
+    v = jax.lax.fori_loop(0, cfg.filter_passes * num, project, v)  # last: see module doc
     heading = jnp.arctan2(v[1], v[0])
     err = jnp.arctan2(jnp.sin(heading - yaw), jnp.cos(heading - yaw))
     wz = jnp.where(jnp.linalg.norm(v) > 0.1, jnp.clip(1.5 * err, -1.0, 1.0), wz_goal)

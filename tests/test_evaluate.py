@@ -186,6 +186,50 @@ def test_blind_walks_into_the_platform_and_potential_field_goes_around(scripted_
     assert bool(traj.reached[i, last])
 
 
+def _capsules(pos, vel=None):
+    """Two capsule slots (r 0.25, half length 0.6) at ``pos`` [2, 3], both active."""
+    o = obs_lib.empty((obs_lib.CAPSULE, obs_lib.CAPSULE))
+    return o.replace(pos=jnp.asarray(pos, jnp.float32), active=jnp.ones(2, bool),
+                     size=jnp.array([[0.25, 0.6, 0.0], [0.25, 0.6, 0.0]]),
+                     vel=jnp.zeros((2, 3)) if vel is None else jnp.asarray(vel, jnp.float32))
+
+
+def _plan(o, pos, vel, dt=DT):
+    cfg = scripted.default_config()
+    v, _, _ = scripted.plan_velocity("potential_field", cfg, jnp.asarray(pos, jnp.float32),
+                                     jnp.float32(0.0), jnp.asarray(vel, jnp.float32),
+                                     jnp.array([5.0, 0.0]), o, 1.0, (0.0, 1.3), dt,
+                                     scripted.init_memory(o))
+    return np.asarray(v), cfg
+
+
+def test_potential_field_filter_holds_inside_the_safe_distance():
+    """The CBF filter comes after the speed cap: (v - v_obs) . eta >= -gamma (D - safe)
+    holds for a capsule 0.30 m to the side (inside safe_distance 0.45) while moving at
+    max_speed past it (a speed clip after the filter shrank the normal part: 0.29 < 0.30);
+    the second capsule is far and static."""
+    o = _capsules([[0.0, 0.55, 0.6], [30.0, 30.0, 0.6]])
+    v, cfg = _plan(o, [0.0, 0.0], [1.0, 0.0])
+    d = 0.55 - 0.25  # axis to capsule surface, horizontally
+    need = cfg.cbf_gamma * (cfg.safe_distance - d)  # away from it, along -y
+    assert -v[1] >= need - 1e-6, (v, need)
+
+
+def test_potential_field_look_ahead_is_for_moving_obstacles_only():
+    """A static capsule's repulsion is the same whether or not some other obstacle,
+    30 m away, moves (one global 'moving' flag counted every static slot twice)."""
+    near = [1.0, 0.3, 0.6]
+    still = _capsules([near, [30.0, 30.0, 0.6]])
+    far_moving = _capsules([near, [30.0, 30.0, 0.6]], vel=[[0, 0, 0], [0.5, 0, 0]])
+    a, _ = _plan(still, [0.0, 0.0], [0.0, 0.0], dt=1.0)  # dt 1 s: no acceleration cap
+    b, _ = _plan(far_moving, [0.0, 0.0], [0.0, 0.0], dt=1.0)
+    np.testing.assert_allclose(a, b, atol=1e-6)
+    # ... and a capsule coming at the robot does add its look-ahead repulsion
+    coming = _capsules([near, [30.0, 30.0, 0.6]], vel=[[-0.5, 0, 0], [0, 0, 0]])
+    c, _ = _plan(coming, [0.0, 0.0], [0.0, 0.0], dt=1.0)
+    assert not np.allclose(a, c, atol=1e-3)
+
+
 def test_unknown_planner_fails_clearly():
     with pytest.raises(ValueError, match=r"unknown scripted planner 'teleport'.*blind"):
         evaluate.make_kinematic_sweep("teleport", scripted.default_config(), 10, dt=DT)
