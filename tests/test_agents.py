@@ -496,6 +496,27 @@ def test_normalizer_matches_numpy():
     assert float(jnp.max(jnp.abs(clipped["proprio"]))) <= 5.0
 
 
+def test_normalizer_weights_select_samples():
+    """With weights, the statistics are numpy's over the weight-1 samples alone, even
+    when a weight-0 sample is NaN; an all-zero mask keeps the state; weights of another
+    shape than the batch are refused (they broadcast to a wrong mean)."""
+    spec = {"proprio": ((3,), jnp.float32)}
+    st0 = norm_lib.init_normalizer(spec, ("proprio",))
+    rng = np.random.default_rng(1)
+    x = rng.normal(2.0, 3.0, (4, 5, 3)).astype(np.float32)  # [T, B, F]
+    w = (rng.uniform(size=(4, 5)) > 0.4).astype(np.float32)
+    x[w == 0] = np.nan  # what a masked-out (e.g. after-the-end) sample may hold
+    st = norm_lib.update_normalizer(st0, {"proprio": jnp.asarray(x)}, jnp.asarray(w))
+    kept = x[w == 1]
+    np.testing.assert_allclose(st["proprio"]["mean"], kept.mean(0), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(st["proprio"]["var"], kept.var(0), rtol=1e-4)
+    assert float(st["proprio"]["count"]) == w.sum()
+    same = norm_lib.update_normalizer(st, {"proprio": jnp.asarray(x)}, jnp.zeros((4, 5)))
+    jax.tree.map(np.testing.assert_array_equal, same, st)
+    with pytest.raises(ValueError, match=r"weights of shape \(5,\) for 'proprio'"):
+        norm_lib.update_normalizer(st0, {"proprio": jnp.asarray(x)}, jnp.ones(5))
+
+
 # --------------------------------------------------------------------------------------
 # reset pool and per-cost settings
 

@@ -36,8 +36,10 @@ def update_normalizer(state: dict, obs: Mapping, weights: jax.Array | None = Non
     Args:
       state: normalizer state (see module doc).
       obs: observation dict; ``obs[k]`` is f32 [*batch, *shape] for each key of ``state``.
-      weights: optional f32 [*batch] 0/1 mask of the samples to include.
+      weights: optional f32 [*batch] 0/1 mask of the samples to include (a sample of
+        weight 0 does not enter the statistics, even if it is not finite).
     Returns: the updated state (same structure).
+    Raises ValueError if ``weights`` is not of the batch shape (no broadcasting).
     """
     new = {}
     for k, s in state.items():
@@ -47,7 +49,11 @@ def update_normalizer(state: dict, obs: Mapping, weights: jax.Array | None = Non
         if weights is None:
             w = jnp.ones(x.shape[:nb_dims], jnp.float32)
         else:
+            if tuple(weights.shape) != tuple(x.shape[:nb_dims]):
+                raise ValueError(f"normalizer weights of shape {tuple(weights.shape)} for "
+                                 f"{k!r} of batch shape {tuple(x.shape[:nb_dims])}")
             w = weights.astype(jnp.float32)
+            x = jnp.where(w.reshape(w.shape + (1,) * s["mean"].ndim) > 0, x, 0.0)
         wx = w.reshape(w.shape + (1,) * s["mean"].ndim)
         n_b = jnp.sum(w)
         safe_n = jnp.maximum(n_b, 1.0)
