@@ -92,8 +92,11 @@ class ChunkedPointEncoder(nn.Module):
     recomputed in backprop, keeps the activation memory at one slice's. A time step
     with more than ``chunk`` frames is split into ``k`` strided slices (frames
     ``j, j + k, j + 2k, ...``), so the batch axis is never cut into blocks: a batch
-    sharded over devices stays sharded the same way and no device needs another's
-    frames. Same math and same parameters as :class:`PointEncoder` (under ``enc``).
+    sharded over D devices stays sharded the same way and no device needs another's
+    frames, provided D divides ``b / k`` (``b`` frames per time step, ``k`` the
+    smallest divisor of ``b`` with ``b / k <= chunk``; true for the power-of-two env
+    counts; otherwise XLA all-gathers the slices). Same math and same parameters as
+    :class:`PointEncoder` (under ``enc``).
     """
     hidden: Sequence[int]
     embed: int
@@ -165,12 +168,19 @@ class PointEncoder(nn.Module):
 
     ``dtype="bfloat16"`` computes the per-point layers (the bulk of the cost) in
     bfloat16 with float32 parameters; pooling sums and the embedding stay float32.
-    ``impl`` picks how the per-point layers and the pooling run (same math, same
-    parameter tree): ``"xla"`` (plain JAX), ``"pallas"`` (the fused kernel of
+    ``impl`` picks how the per-point layers and the pooling run (same parameter tree;
+    the same math in float32): ``"xla"`` (plain JAX), ``"pallas"`` (the fused kernel of
     :mod:`shc.agents.fused_pointnet` on a GPU, where the per-point activations never
     leave the chip; plain JAX on other backends) or ``"pallas_interpret"`` (the
     kernel in Pallas interpret mode on any backend: tests). The fused kernel needs
-    the ELU activation. The parameter tree depends on neither ``dtype`` nor ``impl``."""
+    the ELU activation. The parameter tree depends on neither ``dtype`` nor ``impl``.
+
+    In bfloat16 the two differ: the XLA path rounds the points themselves (1.6 cm at
+    8 m) and every layer's inputs to bfloat16, the fused kernel keeps layer 1 and the
+    ELUs in float32 (rounding the inputs of layers >= 2); on 8 x 64 points in +-8 m
+    their outputs differ by ~3e-3 of their range. A policy trained with ``"pallas"``
+    in bfloat16 is evaluated off the GPU by the XLA path, i.e. with slightly other
+    numerics (the committed G1 runs trained with ``"xla"``)."""
     hidden: Sequence[int]
     embed: int
     activation: str = "elu"
