@@ -317,6 +317,8 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
     if std_floor and not str(t.get("init_from", "")):
         raise ValueError("train.init_std_floor needs train.init_from (the policy whose action "
                          "std it raises)")
+    if std_floor:  # the range check of raise_action_std, before anything is compiled
+        nets_lib.raise_action_std({"log_std": np.zeros(1, np.float32)}, std_floor)
     if str(t.get("init_from", "")) and not os.path.isdir(str(t.init_from)):
         raise ckpt_lib.CheckpointError(f"train.init_from={str(t.init_from)!r}: no such folder")
     # what a resumed run's env config changes against its previous launch (said below)

@@ -642,3 +642,8 @@ def test_raise_action_std_floors_the_log_std_only():
                                   np.asarray(out["log_std"])[1:])
     with pytest.raises(ValueError, match="must be > 0"):
         raise_action_std(params, 0.0)
+    # the policy clips log_std to [-5, 2]: a floor outside (e^-5, e^2] cannot act (it
+    # counted raw entries raised while the policy's std stayed e^-5 or e^2)
+    for floor in (np.exp(-6.0), 8.0):
+        with pytest.raises(ValueError, match="outside the policy's std range"):
+            raise_action_std(params, floor)

@@ -311,6 +311,11 @@ def test_continue_a_run_from_its_export(tmp_path):
     with pytest.raises(ValueError, match="init_std_floor must be >= 0"):
         train_lib.train(copy.deepcopy(cfg2), str(tmp_path / "eight"), log=lambda m: None)
     with cfg2.unlocked():
+        cfg2.train.init_std_floor = 10.0  # above e^2, the policy's std clip
+    with pytest.raises(ValueError, match="outside the policy's std range"):
+        train_lib.train(copy.deepcopy(cfg2), str(tmp_path / "eight"), log=lambda m: None)
+    assert not (tmp_path / "eight").exists()  # refused before anything was written
+    with cfg2.unlocked():
         cfg2.train.init_from, cfg2.train.init_continue, cfg2.train.init_std_floor = "", False, 0.5
     with pytest.raises(ValueError, match="init_std_floor needs train.init_from"):
         train_lib.train(cfg2, str(tmp_path / "nine"), log=lambda m: None)

@@ -353,9 +353,16 @@ def raise_action_std(params: Mapping[str, Any], floor: float) -> tuple[dict, jax
     """``params`` with each action std below ``floor`` raised to it (``log_std`` set to
     ``log(floor)`` where it was lower; the rest unchanged), and how many were raised
     (int32 []; jittable). ``train.init_std_floor``: a warm start's exploration noise back
-    up (bench.toy_staged)."""
+    up (bench.toy_staged). The policy clips ``log_std`` to [LOG_STD_MIN, LOG_STD_MAX], so
+    the floor must lie inside (exp(LOG_STD_MIN), exp(LOG_STD_MAX)] to act (then every
+    raised entry changes the policy's clipped std too)."""
     if not floor > 0:
         raise ValueError(f"action std floor must be > 0, got {floor}")
+    lo_std, hi_std = float(np.exp(LOG_STD_MIN)), float(np.exp(LOG_STD_MAX))
+    if not lo_std < floor <= hi_std:
+        raise ValueError(f"action std floor {floor:g} is outside the policy's std range "
+                         f"({lo_std:.3g}, {hi_std:.3g}] (log_std is clipped to "
+                         f"[{LOG_STD_MIN}, {LOG_STD_MAX}])")
     log_std = jnp.asarray(params["log_std"])
     lo = jnp.asarray(np.log(floor), log_std.dtype)
     return dict(params, log_std=jnp.maximum(log_std, lo)), jnp.sum(log_std < lo)
