@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import glob
 import json
 import math
 import os
@@ -597,6 +598,13 @@ def evaluate(policies: Sequence[Policy], scenarios: Sequence[str], *, trials: in
         raise ArgumentError("no policy to evaluate: give --checkpoint and/or --policy scripted")
     if joystick_trials < 0:
         raise ArgumentError(f"joystick trials must be >= 0, got {joystick_trials}")
+    if not (math.isfinite(goal_speed) and goal_speed > 0):
+        raise ArgumentError(f"goal speed must be a positive number of m/s, got {goal_speed}")
+    goal_speed = float(goal_speed)
+    if plot_trials < 0:
+        raise ArgumentError(f"plot trials must be >= 0 (0: no plots), got {plot_trials}")
+    if joystick_seconds is not None and joystick_trials <= 0:
+        raise ArgumentError("a joystick episode length needs joystick trials (--joystick N)")
     joystick_seconds = scen.JOYSTICK_TIME_S if joystick_seconds is None else joystick_seconds
     if not joystick_seconds > 0:
         raise ArgumentError(f"joystick episodes must last > 0 s, got {joystick_seconds}")
@@ -611,6 +619,11 @@ def evaluate(policies: Sequence[Policy], scenarios: Sequence[str], *, trials: in
     if env_cfg is None:
         mjx = [p for p in policies if p.kind == "mjx"]
         env_cfg = mjx[0].env_cfg if mjx else default_env_config()
+    for p in policies:  # the step limits and times are in the sweep's control steps
+        if p.kind == "mjx" and float(p.env_cfg.ctrl_dt) != float(env_cfg.ctrl_dt):
+            raise ArgumentError(f"policy {p.name}: its env steps every {p.env_cfg.ctrl_dt} s, "
+                                f"the sweep every {env_cfg.ctrl_dt} s (evaluate policies of "
+                                "one control rate together)")
     try:
         mesh = parallel.make_mesh(num_devices, jax.local_devices())
     except ValueError as e:  # e.g. more devices than this process has
@@ -650,14 +663,17 @@ def evaluate(policies: Sequence[Policy], scenarios: Sequence[str], *, trials: in
                      "max_steps": batch.limit_steps if batch else {},
                      "scenarios": list(scenarios),
                      "joystick_trials": int(joystick_trials),
-                     "joystick_time_s": float(joystick_seconds),
+                     # the length that ran: whole control steps (joystick_batch)
+                     "joystick_time_s": max(1, int(round(joystick_seconds / float(
+                         env_cfg.ctrl_dt)))) * float(env_cfg.ctrl_dt),
                      "joystick_settle_s": JOYSTICK_SETTLE_S,
                      "unsafe_distance": metrics_lib.UNSAFE_DISTANCE,
                      "comfort_distance": metrics_lib.COMFORT_DISTANCE},
         "policies": {p.name: {"kind": p.kind, "source": p.source,
                               **({"planner": p.planner} if p.planner else {})}
                      for p in policies},
-        "scenarios": {s: {"title": scen.SCENARIO_TITLES[s], "time_limit_s": scen.TIME_LIMIT_S[s],
+        "scenarios": {s: {"title": scen.SCENARIO_TITLES[s],
+                          "time_limit_s": batch.limit_steps[s] * float(env_cfg.ctrl_dt),
                           "layouts": [_layout_record(_index(layouts_np, i))
                                       for i in range(batch.slices[s].start,
                                                      batch.slices[s].stop)]}
@@ -668,10 +684,14 @@ def evaluate(policies: Sequence[Policy], scenarios: Sequence[str], *, trials: in
     out["markdown"] = table
     if out_dir:
         os.makedirs(out_dir, exist_ok=True)
-        with open(os.path.join(out_dir, "results.json"), "w") as f:
-            json.dump(out, f, indent=1)
-        with open(os.path.join(out_dir, "results.md"), "w") as f:
-            f.write(table)
+        text = json.dumps(out, indent=1)  # fails before a file is touched
+        for name, data in (("results.json", text), ("results.md", table)):
+            path = os.path.join(out_dir, name)
+            with open(path + ".tmp", "w") as f:
+                f.write(data)
+            os.replace(path + ".tmp", path)
+        for old in glob.glob(os.path.join(out_dir, "trajectories_*.png")):
+            os.remove(old)  # an earlier run's plots of other scenarios
         out["plots"] = plot_trajectories(out_dir, batch, layouts_np, trajs,
                                          [p.name for p in policies],
                                          goal_radius=float(env_cfg.goal_radius),
@@ -830,6 +850,8 @@ def plot_trajectories(out_dir: str, batch: Batch, layouts, trajs: dict, policy_n
     for s in batch.scenarios:
         sl = batch.slices[s]
         idx = list(range(sl.start, min(sl.stop, sl.start + num_trials)))
+        if not idx:
+            continue
         fig, axes = plt.subplots(len(idx), 1, figsize=(9, 3.6 * len(idx)), squeeze=False)
         for row, i in enumerate(idx):
             ax = axes[row, 0]
@@ -872,6 +894,9 @@ def parse_scenarios(spec: str) -> list[str]:
     if spec.strip() == "none":
         return []
     names = [s.strip() for s in spec.split(",") if s.strip()]
+    if not names:
+        raise ArgumentError(f"--scenarios {spec!r} names no scenario (use 'none' for the "
+                            "joystick check alone)")
     for s in names:
         scen._check_name(s)  # noqa: SLF001
     return names
@@ -912,8 +937,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
         policies = [checkpoint_policy(c) for c in args.checkpoint]
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
-    for w in args.policy:
-        policies += [p for p in scripted_policies(w) if p.name not in {q.name for q in policies}]
+    scripted_names = set()  # --policy scripted --policy blind: blind once; a checkpoint
+    for w in args.policy:    # named like a scripted policy still clashes (evaluate says so)
+        new = [p for p in scripted_policies(w) if p.name not in scripted_names]
+        scripted_names |= {p.name for p in new}
+        policies += new
     if not policies:
         raise SystemExit("error: nothing to evaluate: give --checkpoint DIR and/or "
                          "--policy scripted")

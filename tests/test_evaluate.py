@@ -1,5 +1,6 @@
 """Metrics, scripted references and the evaluation sweep (CPU, tiny settings)."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -561,9 +562,51 @@ def test_cli_bad_arguments_fail_clearly():
                        (["--scenarios", "ablation", "--ablation-runs", "0"], "ablation runs"),
                        (["--scenarios", "narrow", "--max-steps", "0"], "max steps must be"),
                        (["--scenarios", "narrow", "--num-devices", "999"],
-                        "--num-devices: num_devices=999 but only")):
+                        "--num-devices: num_devices=999 but only"),
+                       (["--scenarios", "narrow", "--goal-speed", "0"], "goal speed must be"),
+                       (["--scenarios", "narrow", "--goal-speed", "nan"], "goal speed must be"),
+                       (["--scenarios", "narrow", "--plot-trials", "-1"], "plot trials must"),
+                       (["--scenarios", ","], "--scenarios ',' names no scenario"),
+                       (["--scenarios", "narrow", "--joystick-seconds", "5"],
+                        "a joystick episode length needs joystick trials")):
         with pytest.raises(SystemExit, match=f"error: {msg}"):
             evaluate.main(["--policy", "blind"] + extra)
+    # a checkpoint named like a scripted reference clashes (it silently replaced it)
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    loco = os.path.join(root, "training", "locomotion", "policy")
+    with pytest.raises(SystemExit, match="policy names must be unique"):
+        evaluate.main(["--checkpoint", f"scripted-blind={loco}", "--policy", "scripted",
+                       "--scenarios", "narrow"])
+    # policies of another control rate than the sweep's are refused (their step limits
+    # and times would be those of the first policy's rate)
+    fast = _zero_policy("fast")
+    fast.env_cfg.unlock()
+    fast.env_cfg.ctrl_dt = 0.04
+    with pytest.raises(ValueError, match="policy fast: its env steps every 0.04 s"):
+        evaluate.evaluate([_zero_policy(), fast], ["narrow"], trials=1)
+
+
+def test_outputs_are_replaced_whole_and_record_what_ran(tmp_path):
+    """results.json records the episode limit that ran (--max-steps), joystick lengths in
+    whole control steps; --plot-trials 0 writes no plot, and an earlier run's plots of
+    other scenarios are removed; a results dict that cannot be written as JSON leaves
+    the old files as they were."""
+    (tmp_path / "trajectories_narrow.png").write_bytes(b"old")
+    out = evaluate.evaluate(evaluate.scripted_policies("blind"), ["ablation"],
+                            ablation_runs=1, max_steps=40, out_dir=str(tmp_path),
+                            plot_trials=0, log=lambda s: None)
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert res["scenarios"]["ablation"]["time_limit_s"] == pytest.approx(0.8)
+    assert out["plots"] == [] and not list(tmp_path.glob("trajectories_*.png"))
+    assert not list(tmp_path.glob("*.tmp"))
+    before = (tmp_path / "results.json").read_text(), (tmp_path / "results.md").read_text()
+    with pytest.raises(TypeError):  # e.g. a source that is not JSON
+        evaluate.evaluate([dataclasses.replace(evaluate.scripted_policies("blind")[0],
+                                               source=object())], ["ablation"],
+                          ablation_runs=1, max_steps=40, out_dir=str(tmp_path),
+                          log=lambda s: None)
+    assert ((tmp_path / "results.json").read_text(),
+            (tmp_path / "results.md").read_text()) == before
 
 
 def test_cli_scripted_writes_table_json_and_plots(tmp_path):
