@@ -754,7 +754,9 @@ def markdown_tables(out: dict) -> str:
                          f" | {_pct(sm['success_rate'])} |")
         for m, (unsafe, uncomf) in PAPER_ABLATION_S.items():
             lines.append(f"| paper: {m} | {unsafe:.1f} s | {uncomf:.1f} s | n/a |")
-        lines.append("")
+        lines += ["", "Times count until a run ends: a collision or fall ends it early, so "
+                  "compare them with its success (the paper does not say how it counts "
+                  "failed runs); ± is the population std over the runs.", ""]
     joy = [p for p in pols if "joystick" in res[p]]
     if joy:
         st = out["settings"]
