@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from conftest import nominal_params
+from conftest import nominal_params, step_quantities
 from shc.envs import geometry, nav, robot, rewards
 from shc.envs import obstacles as obs_lib
 
@@ -312,21 +312,7 @@ def test_link_contact_force_per_geom(g1_env):
 
 
 # ------------------------------------------------------------------ rewards and costs
-def _quantities(**kw):
-    z3, z29 = jnp.zeros(3), jnp.zeros(29)
-    base = dict(base_lin_vel=z3, base_ang_vel=z3, base_vel_world=z3, base_acc_world=z3,
-                gravity=jnp.array([0.0, 0.0, -1.0]), base_height=jnp.asarray(0.75),
-                command=z3, qpos=z29, qvel=z29, qacc=z29, default_qpos=z29,
-                joint_lower=-jnp.ones(29), joint_upper=jnp.ones(29), torques=z29,
-                action=z29, last_action=z29, last_last_action=z29,
-                link_force_xy=jnp.zeros((27, 2)), foot_contact=jnp.ones(2, bool),
-                foot_first_contact=jnp.zeros(2, bool), feet_air_time=jnp.zeros(2),
-                foot_vel_xy=jnp.zeros((2, 2)), d_obs=jnp.asarray(geometry.FAR),
-                eta=jnp.array([1.0, 0.0, 0.0]), rel_vel=z3, d_human=jnp.asarray(geometry.FAR),
-                self_collision=jnp.asarray(False), terminated=jnp.asarray(False))
-    base.update({k: jnp.asarray(v, jnp.float32) if not isinstance(v, jax.Array) else v
-                 for k, v in kw.items()})
-    return rewards.StepQuantities(**base)
+_quantities = step_quantities
 
 
 SETTINGS = rewards.RewardSettings()

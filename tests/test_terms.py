@@ -6,35 +6,20 @@ in numpy from the term's written definition, not by calling the code under test.
 
 import dataclasses
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import step_quantities
 from shc import metrics
 from shc.agents import losses
-from shc.envs import geometry, rewards
+from shc.envs import rewards
 
 SETTINGS = rewards.RewardSettings()
 NU = 29
 DT = 0.02
 
-
-def _quantities(**kw):
-    """A standing robot, no obstacle, no command; ``kw`` overrides fields."""
-    z3, znu = jnp.zeros(3), jnp.zeros(NU)
-    base = dict(base_lin_vel=z3, base_ang_vel=z3, base_vel_world=z3, base_acc_world=z3,
-                gravity=jnp.array([0.0, 0.0, -1.0]), base_height=jnp.asarray(0.75),
-                command=z3, qpos=znu, qvel=znu, qacc=znu, default_qpos=znu,
-                joint_lower=-jnp.ones(NU), joint_upper=jnp.ones(NU), torques=znu,
-                action=znu, last_action=znu, last_last_action=znu,
-                link_force_xy=jnp.zeros((27, 2)), foot_contact=jnp.ones(2, bool),
-                foot_first_contact=jnp.zeros(2, bool), feet_air_time=jnp.zeros(2),
-                foot_vel_xy=jnp.zeros((2, 2)), d_obs=jnp.asarray(geometry.FAR),
-                eta=jnp.array([1.0, 0.0, 0.0]), rel_vel=z3, d_human=jnp.asarray(geometry.FAR),
-                self_collision=jnp.asarray(False), terminated=jnp.asarray(False))
-    base.update({k: v if isinstance(v, jax.Array) else jnp.asarray(v) for k, v in kw.items()})
-    return rewards.StepQuantities(**base)
+_quantities = step_quantities
 
 
 def _term(name, q, p=SETTINGS):
