@@ -418,11 +418,18 @@ def test_joint_limit_and_self_collision_costs():
 
 
 def test_reward_is_weighted_sum_times_dt():
-    q = _quantities(command=jnp.array([0.0, 0.0, 0.0]))
+    """r = ctrl_dt * sum scale * term, costs in the order asked: standing still at a zero
+    command (tracking terms 1), tilted gravity (0.6, 0, -0.8): orientation 0.36; an
+    obstacle 0.5 m away, approached at 1 m/s: distance cost 1, CBF cost by hand."""
+    q = _quantities(command=jnp.array([0.0, 0.0, 0.0]), gravity=jnp.array([0.6, 0.0, -0.8]),
+                    d_obs=0.5, eta=jnp.array([-1.0, 0.0, 0.0]), rel_vel=[1.0, 0.0, 0.0])
     scales = {"tracking_lin_vel": 2.0, "tracking_ang_vel": 0.5, "orientation": -2.0}
     r, c, terms = rewards.compute(q, SETTINGS, scales, ("distance", "cbf"))
-    assert float(r) == pytest.approx(0.02 * (2.0 + 0.5))
-    assert c.shape == (2,) and set(terms) == set(scales)
+    assert float(terms["orientation"]) == pytest.approx(0.36, rel=1e-5)
+    assert float(r) == pytest.approx(0.02 * (2.0 + 0.5 - 2.0 * 0.36), rel=1e-5)
+    cbf = -(SETTINGS.cbf_gamma * (0.5 - SETTINGS.cbf_d_min) / 0.02 - 1.0)  # 1.75
+    np.testing.assert_allclose(np.asarray(c), [1.0, cbf], rtol=1e-5)
+    assert set(terms) == set(scales)
 
 
 def test_only_positive_clips_the_terms_but_not_termination_or_shaping():
