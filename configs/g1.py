@@ -190,7 +190,13 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
         c.train = _train()
         if variant == "ppo_shaping":
             c.agent.algo = "ppo"
+            # The costs are logged only: their critics must not train the perception the
+            # actor shares (value_grad_to_perception) or take part in the gradient clip.
+            c.agent.cost_value_coef = 0.0
         elif variant == "ppo_lag":
+            # Not one of the paper's baselines. With the paper's limits d_j = 0 and costs
+            # >= 0 the violation is never negative, so each multiplier only grows (to
+            # lagrange_max): give agent.cost_limit.<cost> > 0 for a two-sided Lagrangian.
             c.agent.algo = "ppo_lag"
         elif variant == "locomotion":
             c.env.curriculum.max_level = 0.0
@@ -201,7 +207,7 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
         elif variant == "smoke":
             c.agent.network = _network(point_hidden=(16,), lidar_embed=16, gru_size=16,
                                        actor_hidden=(32,), critic_hidden=(32,),
-                                       remat_encoder=False)
+                                       remat_encoder=False, init_log_std=-0.7)
             c.agent.num_epochs = 1
             c.agent.num_minibatches = 2
             c.train = _train(num_envs=4, unroll_length=4, num_train_steps=3, log_every=1,

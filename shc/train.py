@@ -582,6 +582,10 @@ def _parse_flags(argv):
     """absl's flag parsing, with a bad ``--config.<key>`` override as a one-line error."""
     from absl import app
 
+    for arg in argv[1:]:  # the label would say one variant while the contents are another's
+        if arg.split("=", 1)[0] == "--config.variant":
+            raise SystemExit(f"error: {arg}: the variant is chosen by the config argument "
+                             "(--config=configs/g1.py:<variant>), not overridden")
     try:
         return app.parse_flags_with_usage(argv)
     except (KeyError, AttributeError) as e:  # what ml_collections raises for such a key

@@ -873,7 +873,9 @@ def test_cli_bad_inputs_are_one_line_errors(tmp_path):
              (_cli(wd, "--config.trian.num_envs=2"), "no key 'trian.num_envs'"),
              (bad_file, "configs/nope.py"),
              (_cli(wd, "--config.train.init_continue=True"),
-              "error: train.init_continue=True needs train.init_from")]
+              "error: train.init_continue=True needs train.init_from"),
+             (_cli(wd, "--config.variant=p3o_cbf"),
+              "error: --config.variant=p3o_cbf: the variant is chosen by the config argument")]
     for cmd, want in cases:
         r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
         assert r.returncode != 0 and "Traceback" not in r.stderr, r.stderr
@@ -1086,3 +1088,24 @@ def test_env_config_changes_lists_dotted_keys(tmp_path):
     empty = tmp_path / "empty" / "a" / "b"  # nothing saved in it or two parents up
     empty.mkdir(parents=True)
     assert train_lib.env_config_changes(str(empty), now) == []
+
+
+def test_variants_hold_what_the_paper_and_readme_say():
+    """Each G1 variant's algorithm, costs and reward switches (paper: P3O-CBF; P3O with
+    the distance cost and no comfort terms; PPO-RewardShaping with the proximity folded
+    into the reward, its costs logged only, so their critics train nothing the actor
+    shares); smoke is p3o_cbf with a tiny network (same exploration noise)."""
+    from configs import g1 as g1_configs
+
+    want = {"p3o_cbf": ("p3o", True, False, 1.0), "p3o": ("p3o", False, False, 1.0),
+            "ppo_shaping": ("ppo", False, True, 0.0), "ppo_lag": ("ppo_lag", True, False, 1.0),
+            "locomotion": ("p3o", True, False, 1.0), "smoke": ("p3o", True, False, 1.0)}
+    ref = g1_configs.get_config("p3o_cbf")
+    for v, (algo, comfort, shaping, cvf) in want.items():
+        c = g1_configs.get_config(v)
+        got = (c.agent.algo, c.env.comfort_rewards, c.env.reward_shaping,
+               c.agent.cost_value_coef)
+        assert got == (algo, comfort, shaping, cvf), (v, got)
+        assert c.agent.network.init_log_std == ref.agent.network.init_log_std, v
+        assert "cbf" in c.env.costs if v != "p3o" else set(c.env.costs) == {
+            "distance", "joint_limit", "self_collision"}, v
