@@ -311,6 +311,21 @@ def test_training_obstacle_draws_are_independent():
 
 
 # ----------------------------------------------------------------------- curriculum
+def test_curriculum_settings_are_checked():
+    """Swapped bounds, negative steps and an EMA outside (0, 1] are refused by name."""
+    for key, value, msg in (("min_level", 0.8, "min_level <= max_level"),
+                            ("max_level", 1.5, "max_level <= 1"),
+                            ("step_down", -0.1, "step_down must be >= 0"),
+                            ("ema", 0.0, "ema must lie in")):
+        cfg = curriculum.default_config()
+        if key == "min_level":
+            cfg.max_level = 0.2
+        cfg[key] = value
+        with pytest.raises(ValueError, match=msg):
+            curriculum.init(4, cfg)
+    curriculum.init(4, curriculum.default_config())
+
+
 def test_curriculum_rises_with_success_and_falls_with_failure():
     cfg = curriculum.default_config()
     cfg.init_level = 0.5

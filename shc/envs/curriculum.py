@@ -61,9 +61,24 @@ class CurriculumState:
     success_rate: jax.Array  # f32 [num_envs] EMA of episode success (statistic only)
 
 
+def check_config(cfg: ml_collections.ConfigDict) -> None:
+    """Raises ValueError unless 0 <= min_level <= max_level <= 1, the steps are >= 0 and
+    0 < ema <= 1 (a swapped pair of bounds silently pinned every level to max_level)."""
+    lo, hi = float(cfg.min_level), float(cfg.max_level)
+    if not 0.0 <= lo <= hi <= 1.0:
+        raise ValueError(f"env.curriculum needs 0 <= min_level <= max_level <= 1, got "
+                         f"min_level={lo}, max_level={hi}")
+    for k in ("step_up", "step_down", "step_timeout", "init_spread"):
+        if float(cfg[k]) < 0:
+            raise ValueError(f"env.curriculum.{k} must be >= 0, got {cfg[k]}")
+    if not 0.0 < float(cfg.ema) <= 1.0:
+        raise ValueError(f"env.curriculum.ema must lie in (0, 1], got {cfg.ema}")
+
+
 def init(num_envs: int, cfg: ml_collections.ConfigDict | None = None) -> CurriculumState:
-    """Initial state for ``num_envs`` envs."""
+    """Initial state for ``num_envs`` envs (``cfg`` checked by :func:`check_config`)."""
     cfg = default_config() if cfg is None else cfg
+    check_config(cfg)
     spread = jnp.linspace(0.0, 1.0, num_envs) if num_envs > 1 else jnp.zeros((num_envs,))
     level = jnp.clip(cfg.init_level + cfg.init_spread * spread, cfg.min_level, cfg.max_level)
     return CurriculumState(
