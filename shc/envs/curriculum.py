@@ -69,9 +69,9 @@ def check_config(cfg: ml_collections.ConfigDict) -> None:
         raise ValueError(f"env.curriculum needs 0 <= min_level <= max_level <= 1, got "
                          f"min_level={lo}, max_level={hi}")
     for k in ("step_up", "step_down", "step_timeout", "init_spread"):
-        if float(cfg[k]) < 0:
+        if float(cfg.get(k, 0.0)) < 0:  # (older saved configs lack some keys)
             raise ValueError(f"env.curriculum.{k} must be >= 0, got {cfg[k]}")
-    if not 0.0 < float(cfg.ema) <= 1.0:
+    if not 0.0 < float(cfg.get("ema", 0.05)) <= 1.0:
         raise ValueError(f"env.curriculum.ema must lie in (0, 1], got {cfg.ema}")
 
 
