@@ -147,6 +147,28 @@ def commit_id(cwd: str | None = None) -> str:
         return ""
 
 
+def check_switched_off_scales(cfg) -> None:
+    """Raises ValueError for an ``env.reward_scales.<term>`` changed from its default
+    while the term's switch (``env.comfort_rewards`` / ``env.reward_shaping``) is off:
+    the env zeroes such a term, so the override would be dropped silently. (A launch
+    check: the env itself takes any saved config.)"""
+    env = cfg.get("env")
+    if env is None or "reward_scales" not in env:
+        return  # e.g. the toy env
+    from shc.envs import rewards
+
+    default = rewards.default_scales()
+    for switch, group in (("comfort_rewards", rewards.COMFORT),
+                          ("reward_shaping", rewards.SHAPING)):
+        if switch not in env or env[switch]:
+            continue
+        for n in group:
+            v = env.reward_scales.get(n)
+            if v is not None and float(v) != float(default.get(n, 0.0)):
+                raise ValueError(f"env.reward_scales.{n}={v} has no effect: "
+                                 f"env.{switch}=False zeroes it (set env.{switch}=True)")
+
+
 def append_chunk_record(path: str, record: dict) -> None:
     """Append one JSON line to the run's chunk log (append-only: one line per call of
     :func:`train`, i.e. per training chunk)."""
@@ -319,6 +341,7 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
                          "std it raises)")
     if std_floor:  # the range check of raise_action_std, before anything is compiled
         nets_lib.raise_action_std({"log_std": np.zeros(1, np.float32)}, std_floor)
+    check_switched_off_scales(cfg)
     if str(t.get("init_from", "")) and not os.path.isdir(str(t.init_from)):
         raise ckpt_lib.CheckpointError(f"train.init_from={str(t.init_from)!r}: no such folder")
     # what a resumed run's env config changes against its previous launch (said below)

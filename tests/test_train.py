@@ -1109,3 +1109,19 @@ def test_variants_hold_what_the_paper_and_readme_say():
         assert c.agent.network.init_log_std == ref.agent.network.init_log_std, v
         assert "cbf" in c.env.costs if v != "p3o" else set(c.env.costs) == {
             "distance", "joint_limit", "self_collision"}, v
+    # a weight changed for a term the variant switches off is refused at launch
+    from shc import train as train_lib
+
+    c = g1_configs.get_config("p3o")
+    train_lib.check_switched_off_scales(c)
+    with c.unlocked():
+        c.env.reward_scales.proxemic_comfort = -2.0
+    with pytest.raises(ValueError, match="reward_scales.proxemic_comfort=-2.0 has no effect: "
+                                         "env.comfort_rewards=False"):
+        train_lib.check_switched_off_scales(c)
+    c = g1_configs.get_config("p3o_cbf")
+    with c.unlocked():
+        c.env.reward_scales.proximity = -5.0
+    with pytest.raises(ValueError, match="env.reward_shaping=False zeroes it"):
+        train_lib.check_switched_off_scales(c)
+    train_lib.check_switched_off_scales(g1_configs.get_config("toy"))
