@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
-import os
 import platform
 import statistics
 import sys
@@ -38,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from shc import lidar
+from shc.agents.checkpoint import atomic_write
 from shc.lidar import geoms as geoms_lib
 
 N_OBST = 16
@@ -273,9 +273,7 @@ def main(argv=None):
         notes=notes,
         results=results,
     )
-    with open(args.out + ".tmp", "w") as f:
-      json.dump(out, f, indent=2)
-    os.replace(args.out + ".tmp", args.out)
+    atomic_write(args.out, json.dumps(out, indent=2))
     return out
 
   builder = _Casters()

@@ -509,16 +509,16 @@ def main(argv=None):
     # commit it sent (SHC_COMMIT=<sha> written out on the workstation; a $(git rev-parse)
     # in the command would run against the stale .git). Without SHC_COMMIT, commit_id
     # flags such a tree as <sha>+dirty; a malformed SHC_COMMIT is an error.
+    from shc.agents.checkpoint import atomic_write
     from shc.train import commit_id
     meta["commit"] = commit_id()
     rows = []
 
     def add(row):  # bench.json is rewritten after every row: a killed run keeps its rows
         rows.append(row)
-        path = os.path.join(a.out, "bench.json")
-        with open(path + ".tmp", "w") as f:  # replaced whole: a kill mid-write loses nothing
-            json.dump(dict(meta=meta, rows=rows), f, indent=1)
-        os.replace(path + ".tmp", path)
+        # replaced whole: a kill mid-write loses nothing
+        atomic_write(os.path.join(a.out, "bench.json"),
+                     json.dumps(dict(meta=meta, rows=rows), indent=1))
 
     base = make_env(None)
     lidar_envs = {}

@@ -130,14 +130,16 @@ def markdown(commands: np.ndarray, mjx: dict, muj: dict, seconds: float) -> str:
     return "\n".join(lines)
 
 
+GRID_DEFAULTS = {"vx": "-0.6,-0.3,0,0.5,1.0", "vy": "-0.4,0,0.4", "yaw": "0"}
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(prog="python -m bench.sim2sim_grid",
                                  description=__doc__.split("\n\n")[0])
     ap.add_argument("--checkpoint", required=True,
                     help="[NAME=]run folder, checkpoints folder or policy export")
-    ap.add_argument("--vx", default=None, help="grid values (default -0.6,-0.3,0,0.5,1.0)")
-    ap.add_argument("--vy", default=None, help="grid values (default -0.4,0,0.4)")
-    ap.add_argument("--yaw", default=None, help="grid values (default 0)")
+    for k, v in GRID_DEFAULTS.items():  # None: not given (an error with --joystick)
+        ap.add_argument(f"--{k}", default=None, help=f"grid values (default {v})")
     ap.add_argument("--joystick", type=int, default=0,
                     help="N > 0: instead of the grid, the gait check's N joystick episodes "
                          "(shc.evaluate --joystick N), their MJX commands replayed in C MuJoCo")
@@ -152,13 +154,12 @@ def main(argv=None) -> dict:
 
     if a.joystick < 0:
         raise evaluate.ArgumentError(f"--joystick must be >= 0, got {a.joystick}")
-    grid = {k: getattr(a, k) for k in ("vx", "vy", "yaw")}
-    if a.joystick and any(v is not None for v in grid.values()):
-        given = ", ".join(f"--{k}" for k, v in grid.items() if v is not None)
-        raise evaluate.ArgumentError(f"{given}: the grid's values, not used with --joystick "
-                                     "(its commands are the gait check's)")
-    grid = {k: v if v is not None else d for (k, v), d in
-            zip(grid.items(), ("-0.6,-0.3,0,0.5,1.0", "-0.4,0,0.4", "0"))}
+    given = [k for k in GRID_DEFAULTS if getattr(a, k) is not None]
+    if a.joystick and given:
+        raise evaluate.ArgumentError(f"{', '.join('--' + k for k in given)}: the grid's "
+                                     "values, not used with --joystick (its commands are "
+                                     "the gait check's)")
+    grid = {k: getattr(a, k) or v for k, v in GRID_DEFAULTS.items()}
     seconds = a.seconds if a.seconds is not None else (
         scen.JOYSTICK_TIME_S if a.joystick else 10.0)
     if not seconds > 0:

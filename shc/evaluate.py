@@ -684,12 +684,11 @@ def evaluate(policies: Sequence[Policy], scenarios: Sequence[str], *, trials: in
     out["markdown"] = table
     if out_dir:
         os.makedirs(out_dir, exist_ok=True)
+        from shc.agents.checkpoint import atomic_write
+
         text = json.dumps(out, indent=1)  # fails before a file is touched
-        for name, data in (("results.json", text), ("results.md", table)):
-            path = os.path.join(out_dir, name)
-            with open(path + ".tmp", "w") as f:
-                f.write(data)
-            os.replace(path + ".tmp", path)
+        atomic_write(os.path.join(out_dir, "results.json"), text)
+        atomic_write(os.path.join(out_dir, "results.md"), table)
         for old in glob.glob(os.path.join(out_dir, "trajectories_*.png")):
             os.remove(old)  # an earlier run's plots of other scenarios
         out["plots"] = plot_trajectories(out_dir, batch, layouts_np, trajs,

@@ -409,7 +409,7 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
     if main_proc:
         # this launch's config, written once the resume or warm start has accepted it (a
         # refused launch leaves the run's config.json as its last accepted launch wrote it)
-        ckpt_lib._atomic_write(os.path.join(workdir, "config.json"),
+        ckpt_lib.atomic_write(os.path.join(workdir, "config.json"),
                                json.dumps(ckpt_lib.config_to_dict(cfg), indent=2).encode())
         close_killed_chunk(workdir, ckpt.latest_step(), log)
         from tensorboardX import SummaryWriter
@@ -460,7 +460,7 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
         still leaves a line, whose ``end_step`` the next launch corrects to the checkpoint
         it resumes from (:func:`close_killed_chunk`)."""
         if main_proc:
-            ckpt_lib._atomic_write(partial_path, json.dumps(
+            ckpt_lib.atomic_write(partial_path, json.dumps(
                 chunk(at, stopped_by_signal=False, killed=True), sort_keys=True).encode())
         ckpt.save(at, state, cfg, learner.spec)
         log(f"checkpoint at step {at}")

@@ -107,7 +107,7 @@ def test_bench_policy_rows_follow_train_rays(tmp_path):
     rows = json.loads((tmp_path / "bench.json").read_text())["rows"]
     assert [r["name"] for r in rows] == ["policy forward, LiDAR 0 rays"]
     assert "error" not in rows[0] and rows[0]["env_steps_per_s"] > 0
-    assert not (tmp_path / "bench.json.tmp").exists()
+    assert not list(tmp_path.glob("bench.json.tmp*"))
     # a row that fails is recorded with its error, and the exit status says so
     rc = bench_run.main(["--only", "policy", "--variant", "toy", "--train-rays", "0",
                          "--envs", "2", "--steps", "2", "--repeats", "1", "--out", str(tmp_path)])

@@ -598,7 +598,7 @@ def test_outputs_are_replaced_whole_and_record_what_ran(tmp_path):
     res = json.loads((tmp_path / "results.json").read_text())
     assert res["scenarios"]["ablation"]["time_limit_s"] == pytest.approx(0.8)
     assert out["plots"] == [] and not list(tmp_path.glob("trajectories_*.png"))
-    assert not list(tmp_path.glob("*.tmp"))
+    assert not list(tmp_path.glob("*.tmp*"))
     before = (tmp_path / "results.json").read_text(), (tmp_path / "results.md").read_text()
     with pytest.raises(TypeError):  # e.g. a source that is not JSON
         evaluate.evaluate([dataclasses.replace(evaluate.scripted_policies("blind")[0],

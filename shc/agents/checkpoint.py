@@ -156,13 +156,20 @@ def _file_manifest(root: str) -> dict:
     return out
 
 
-def _atomic_write(path: str, data: bytes) -> None:
+def atomic_write(path: str, data: bytes | str) -> None:
+    """Write ``data`` (str: UTF-8) to ``path`` whole or not at all: a temporary file
+    beside it (removed if the write fails), synced, then renamed over it."""
     tmp = f"{path}.tmp.{os.getpid()}"
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data.encode() if isinstance(data, str) else data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
 
 
 def check_compatible(meta: Mapping, cfg_dict: Mapping, spec: Mapping,
@@ -286,7 +293,7 @@ class Checkpointer:
         if parallel.is_main_process():
             step_dir = self._step_dir(step)
             manifest = {"files": _file_manifest(os.path.join(step_dir, "state"))}
-            _atomic_write(os.path.join(step_dir, MANIFEST), json.dumps(manifest).encode())
+            atomic_write(os.path.join(step_dir, MANIFEST), json.dumps(manifest).encode())
         parallel.sync(f"shc_checkpoint_saved_{int(step)}")
 
     def _step_dir(self, step: int) -> str:
@@ -634,7 +641,7 @@ def replace_together(files) -> None:
     the renamed new ones beside the old rest with the new rest still staged (a reader
     of the pair checks that its files agree)."""
     for path, data in files:
-        _atomic_write(path + NEXT_SUFFIX, data)
+        atomic_write(path + NEXT_SUFFIX, data)
     for path, _ in files:
         os.replace(path + NEXT_SUFFIX, path)
 

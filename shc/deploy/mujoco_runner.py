@@ -618,15 +618,12 @@ def main(argv=None) -> int:
     text = json.dumps(res, indent=1)
     print(text)
     if args.json:
-        tmp = f"{args.json}.tmp.{os.getpid()}"
+        from shc.agents.checkpoint import atomic_write
+
         try:
-            with open(tmp, "w") as f:
-                f.write(text)
-            os.replace(tmp, args.json)
+            atomic_write(args.json, text)
         except OSError as e:
             print(f"error: cannot write --json {args.json}: {e}", file=sys.stderr)
-            if os.path.exists(tmp):
-                os.remove(tmp)
             return 2
     return 0
 
