@@ -472,7 +472,8 @@ def test_numpy_task_twins_match_jax():
         yaw, g = rng.uniform(-3, 3), rng.uniform(-5, 5, 2)
         cj = np.asarray(commands.goal_command(jnp.asarray(p), jnp.asarray(yaw), jnp.asarray(g),
                                               0.8))
-        np.testing.assert_allclose(mr.goal_command(p, yaw, g, 0.8), cj, atol=1e-5)
+        np.testing.assert_allclose(mr.goal_command(p, yaw, g, 0.8, commands.GOAL_LIN_X,
+                                                   commands.GOAL_LIN_Y), cj, atol=1e-5)
     assert obs_lib.BOX == mr.BOX and obs_lib.SPHERE == mr.SPHERE
 
 
@@ -481,6 +482,11 @@ def test_runner_bad_inputs(g1_untrained, tmp_path, capsys, monkeypatch):
 
     with pytest.raises(ValueError, match="unknown scenario 'nowhere'; known scenarios: suspended"):
         mr.MujocoRunner(g1_untrained, "nowhere")
+    from shc.deploy.policy import OnnxPolicy
+    old_export = OnnxPolicy(g1_untrained)
+    del old_export.meta["task"]["command_bounds"]
+    with pytest.raises(ValueError, match="no task.command_bounds"):
+        mr.MujocoRunner(old_export, "suspended")
     assert mr.main(["--policy", g1_untrained, "--scenario", "nowhere"]) == 2
     assert "unknown scenario" in capsys.readouterr().err
     assert mr.main(["--policy", str(tmp_path / "none.onnx"), "--scenario", "suspended"]) == 2
@@ -565,7 +571,8 @@ def test_runner_command_schedule_and_timing(g1_untrained):
     for _ in range(3):
         g.step()
         q = g.data.qpos
-        want = mr.goal_command(q[:2], mr._yaw(q[3:7]), g.layout["goal"], g.goal_speed)
+        want = mr.goal_command(q[:2], mr._yaw(q[3:7]), g.layout["goal"], g.goal_speed,
+                               *g.cmd_bounds)
         np.testing.assert_allclose(g.obs["proprio"][-1, -3:], want, atol=1e-5)
 
 

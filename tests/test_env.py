@@ -417,6 +417,34 @@ def test_joint_limit_and_self_collision_costs():
     assert float(rewards.cost_self_collision(q, SETTINGS)) == 1.0
 
 
+def test_goal_command_stays_inside_the_joystick_ranges():
+    """The goal rule by hand: straight ahead it asks for ``speed``; a goal at 90 degrees
+    (left) asks for the lateral bound 0.5 m/s, not 0.8; a goal behind at 150 degrees for
+    the velocity along that direction scaled until vx = -0.6; the yaw term saturates."""
+    from shc.envs import commands
+    from shc.envs.nav import EnvParams
+
+    p = EnvParams()
+    np.testing.assert_allclose(commands.GOAL_LIN_X, p.cmd_lin_x)
+    np.testing.assert_allclose(commands.GOAL_LIN_Y, p.cmd_lin_y)
+    z, o = jnp.zeros(2), jnp.zeros(())
+
+    def cmd(goal, speed=0.8):
+        return np.asarray(commands.goal_command(z, o, jnp.asarray(goal, jnp.float32), speed))
+
+    np.testing.assert_allclose(cmd([5.0, 0.0]), [0.8, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(cmd([0.0, 5.0]), [0.0, 0.5, 1.0], atol=1e-6)
+    a = np.deg2rad(150.0)
+    d = np.array([np.cos(a), np.sin(a)])
+    np.testing.assert_allclose(cmd(5 * d), [-0.6, -0.6 * np.tan(a), 1.0], atol=1e-6)
+    # 30 degrees at 0.8 m/s: (0.693, 0.4) is inside the box, unchanged.
+    b = np.deg2rad(30.0)
+    np.testing.assert_allclose(cmd(5 * np.array([np.cos(b), np.sin(b)])),
+                               [0.8 * np.cos(b), 0.4, 1.5 * b], atol=1e-6)
+    # Near the goal the ramp applies first (0.5 m away: half speed), then the box.
+    np.testing.assert_allclose(cmd([0.0, -0.5]), [0.0, -0.4, -1.0], atol=1e-6)
+
+
 def test_reward_is_weighted_sum_times_dt():
     """r = ctrl_dt * sum scale * term, costs in the order asked: standing still at a zero
     command (tracking terms 1), tilted gravity (0.6, 0, -0.8): orientation 0.36; an

@@ -67,15 +67,22 @@ _BAD_STATE_WARNINGS = tuple(int(w) for w in (
 
 
 # ----------------------------------------------------------------------------- numpy task
-def goal_command(pos_xy, yaw, goal_xy, speed, yaw_gain=1.5, max_yaw_rate=1.0,
+def goal_command(pos_xy, yaw, goal_xy, speed, lin_x, lin_y, yaw_gain=1.5, max_yaw_rate=1.0,
                  slow_radius=1.0) -> np.ndarray:
-    """NumPy twin of :func:`shc.envs.commands.goal_command` -> (vx, vy, wz) body frame."""
+    """NumPy twin of :func:`shc.envs.commands.goal_command` -> (vx, vy, wz) body frame;
+    ``lin_x`` / ``lin_y`` (lo, hi): the bounds the velocity is scaled into along its
+    direction (the export's ``task.command_bounds``)."""
     d = np.asarray(goal_xy, np.float64) - np.asarray(pos_xy, np.float64)
     dist = float(np.hypot(d[0], d[1]))
     c, s = np.cos(yaw), np.sin(yaw)
     db = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
     v = speed * min(1.0, dist / slow_radius)
     vb = db / max(dist, 1e-6) * v
+    scale = 1.0
+    for vi, (lo, hi) in zip(vb, (lin_x, lin_y)):
+        bound = hi if vi > 0 else -lo
+        scale = min(scale, 1.0, bound / max(abs(vi), 1e-9))
+    vb = vb * scale
     wz = np.clip(yaw_gain * np.arctan2(db[1], db[0]), -max_yaw_rate, max_yaw_rate)
     return np.array([vb[0], vb[1], wz])
 
@@ -234,6 +241,12 @@ class MujocoRunner:
         self.goal_radius = float(task["goal_radius"])
         self.min_height, self.min_up = float(task["min_base_height"]), float(task["min_up"])
         self.axis_z = tuple(float(v) for v in task["axis_z"])
+        if "command_bounds" not in task:
+            raise ValueError(f"{self.policy.path}'s metadata has no task.command_bounds (an "
+                             "export older than the bounded goal rule of 2026-12-18); export "
+                             "it again with python -m shc.deploy.onnx_export")
+        self.cmd_bounds = tuple(tuple(float(b) for b in task["command_bounds"][k])
+                                for k in ("lin_x", "lin_y"))
         kinds = {v: k for k, v in obs_lib.KIND_NAMES.items()}
         try:
             self.slot_kinds = tuple(kinds[s] for s in task.get("slots", [])) or obs_lib.DEFAULT_SLOTS
@@ -317,7 +330,7 @@ class MujocoRunner:
         """The command in the observation of control step ``self.t``."""
         if self.fixed_command is not None:  # a schedule's last row holds after its end
             return self.fixed_command[min(self.t, len(self.fixed_command) - 1)].copy()
-        return goal_command(pos_xy, yaw, self.layout["goal"], self.goal_speed)
+        return goal_command(pos_xy, yaw, self.layout["goal"], self.goal_speed, *self.cmd_bounds)
 
     def _set_mocap(self):
         o, s = self.obst, self.scene

@@ -320,6 +320,7 @@ def _robot_description(env_cfg: Mapping) -> dict | None:
 
 def describe(meta: Mapping, networks, obs_clip: float, with_robot: bool = True) -> dict:
     """The JSON description of an exported policy (see the module doc)."""
+    from shc.envs import commands as cmd_lib
     from shc.envs import robot as robot_lib
 
     spec = {k: (list(s), str(d)) for k, (s, d) in meta["spec"]["observation_spec"].items()}
@@ -403,7 +404,10 @@ def describe(meta: Mapping, networks, obs_clip: float, with_robot: bool = True) 
                      "axis_z": [float(v) for v in env.get("axis_z", (0.0, 1.3))],
                      "slots": list(env.get("slots", [])),
                      "command": "shc.envs.commands.goal_command (walk to the goal at "
-                                "goal_speed, saturated proportional yaw)"}})
+                                "goal_speed, the body-frame velocity scaled along its "
+                                "direction into command_bounds; saturated proportional yaw)",
+                     "command_bounds": {"lin_x": list(cmd_lib.GOAL_LIN_X),
+                                        "lin_y": list(cmd_lib.GOAL_LIN_Y)}}})
         if with_robot:
             d["robot"] = _robot_description(env)
     return d
