@@ -393,6 +393,13 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
                     f"({len(report['continued'])} run leaves: counters, learning rate, "
                     "Lagrange multipliers, curriculum statistics; Adam's moments and the "
                     "envs fresh)")
+                warmup = int(cfg.agent.get("critic_warmup_steps", 0))
+                if warmup > 0 and int(state.train_steps) >= warmup:
+                    raise ValueError(
+                        f"agent.critic_warmup_steps={warmup} counts from train step 0, and "
+                        f"train.init_continue=True continues {init_from} at step "
+                        f"{int(state.train_steps)}: the actor would never be held. Set it "
+                        f"to {int(state.train_steps)} + the warm-up wanted, or 0")
                 state = _resumed_learning_rate(state, cfg, log)  # as on an exact resume
                 _warn_env_changes(log, env_config_changes(str(t.init_from), cfg.env),
                                   "the run being continued")

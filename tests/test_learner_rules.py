@@ -383,3 +383,14 @@ def test_curriculum_level_steps_per_outcome():
     # the default config keeps the level on a time-out (step_timeout = 0)
     st3 = curriculum.update(st, jnp.ones(5), jnp.zeros(5), jnp.zeros(5), _cur_cfg())
     np.testing.assert_allclose(np.asarray(st3.level), np.full(5, 0.5), rtol=1e-6)
+
+
+def test_unknown_lr_schedule_is_refused():
+    """Any string but the two schedules was a constant rate while shc.train's resume
+    said "KL-adaptive" (it tested ``!= "constant"``)."""
+    cfg = _toy_cfg(0.0)
+    with cfg.unlocked():
+        cfg.agent.lr_schedule = "kl_adaptive"
+    with pytest.raises(ValueError, match=r"agent.lr_schedule='kl_adaptive'; expected one of "
+                                         r"\('constant', 'adaptive'\)"):
+        learner_lib.make_learner(ToyEnv(cfg.env), cfg)

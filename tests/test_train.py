@@ -197,6 +197,13 @@ def test_continue_a_run_from_its_export(tmp_path):
         cfg2.train.init_from, cfg2.train.init_continue = export, True
         cfg2.train.num_train_steps = 2  # a continued run is at step 2 already: no step
         cfg2.train.export_policy = False
+    # a critic warm-up counts from train step 0: one of 2 steps would never hold the actor
+    bad = copy.deepcopy(cfg2)
+    with bad.unlocked():
+        bad.agent.critic_warmup_steps = 2
+    with pytest.raises(ValueError, match=r"critic_warmup_steps=2 counts from train step 0.*"
+                                         r"at step 2: the actor would never be held"):
+        train_lib.train(bad, str(tmp_path / "warm"), log=lambda m: None)
     lines = []
     b = train_lib.train(cfg2, str(tmp_path / "two"), log=lines.append)
     assert int(b.train_steps) == 2 and int(b.env_steps) == int(a.env_steps)

@@ -116,6 +116,7 @@ from shc.agents import normalizer as norm_lib
 
 ALGOS = ("p3o", "ppo", "ppo_lag")
 TIMEOUT_MODES = ("final_value", "drop")
+LR_SCHEDULES = ("constant", "adaptive")
 LIDAR_KEYS = ("lidar", "lidar_mask")
 
 
@@ -318,6 +319,8 @@ def make_learner(env, cfg, mesh=None) -> Learner:
     cost_std_min = float(_cfg_get(a, "cost_adv_std_min", 0.0))
     mask_absent = bool(_cfg_get(a, "mask_absent_costs", True))
     lr_schedule = str(_cfg_get(a, "lr_schedule", "constant"))
+    if lr_schedule not in LR_SCHEDULES:  # any other string was a constant rate, silently
+        raise ValueError(f"agent.lr_schedule={lr_schedule!r}; expected one of {LR_SCHEDULES}")
     desired_kl = float(_cfg_get(a, "desired_kl", 0.01))
     lr_min, lr_max = float(_cfg_get(a, "lr_min", 1e-5)), float(_cfg_get(a, "lr_max", 1e-2))
     # Critic warm-up: for the first ``critic_warmup_steps`` train steps of a run the
@@ -612,6 +615,8 @@ def make_learner(env, cfg, mesh=None) -> Learner:
 
         metrics["episode/return"] = ep_mean(traj["ep_return"])
         metrics["episode/length"] = ep_mean(traj["ep_length"])
+        # episodes that ended bootstrapped (time-out, or the goal reached: the env's
+        # ``truncated``), not the time-outs alone (``episode_end/timeout``)
         metrics["episode/timeout_frac"] = ep_mean(trunc)
         for j, name in enumerate(cost_names):
             metrics[f"rollout/cost/{name}"] = jnp.mean(traj["cost"][..., j])

@@ -55,8 +55,10 @@ def gae(rewards: jax.Array, values: jax.Array, next_values: jax.Array, done: jax
       next_values: f32 like rewards: value of the observation that follows step t
         *in the same episode* -- V(s_{t+1}) when the episode goes on, the value of
         the final observation when step t ended the episode (only used when it
-        ended by time-out). The learner passes the critic's value of the step's
-        final observation.
+        ended by time-out). With ``agent.timeout_bootstrap="final_value"`` the
+        learner passes the critic's value of the step's final observation; with
+        ``"drop"`` V(s_{t+1}), after an episode end the next episode's first value,
+        unused (the time-out step's delta is 0).
       done: [T, *b] 0/1: the episode ended at step t (termination or time-out).
       truncated: [T, *b] 0/1: it ended by time-out only (so ``done`` is also 1).
       gamma, lam: discount and GAE lambda.
