@@ -125,4 +125,7 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except evaluate.ArgumentError as e:  # a bad flag or checkpoint: one line, no traceback
+        raise SystemExit(f"error: {e}") from None

@@ -165,7 +165,7 @@ def main(argv=None) -> dict:
     if not seconds > 0:
         raise evaluate.ArgumentError(f"--seconds must be > 0, got {seconds}")
     policy = evaluate.checkpoint_policy(a.checkpoint)
-    path = a.checkpoint.split("=", 1)[1] if "=" in a.checkpoint else a.checkpoint
+    path = policy.source  # as evaluate parsed [NAME=]DIR (a folder name may hold "=")
     log = lambda s: print(s, file=sys.stderr)  # noqa: E731
     with tempfile.TemporaryDirectory() as tmp:
         onnx_path, err = export_checked(path, tmp)
@@ -197,4 +197,7 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except evaluate.ArgumentError as e:  # a bad flag or checkpoint: one line, no traceback
+        raise SystemExit(f"error: {e}") from None

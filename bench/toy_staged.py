@@ -211,7 +211,7 @@ def run_seed(seed: int, stage1: int, stage2: int, far: float, arms=ARMS, log=pri
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--stage1", type=int, default=100, help="stage-1 train steps")
     ap.add_argument("--stage2", type=int, default=200, help="stage-2 train steps")

@@ -10,9 +10,10 @@
   and ``dynamic`` get ``--trials`` trials (the paper: 30), ``ablation`` gets
   ``--ablation-runs`` (the paper: 10).
 * A policy is either a checkpoint (``--checkpoint [NAME=]DIR``: loaded with
-  ``shc.agents.load_policy``; the env is the checkpoint's saved ``env`` config from
-  ``config.json`` with randomization, pushes and noise at nominal) rolled out in the
-  MJX env, or a scripted reference (``--policy scripted``: both planners of
+  ``shc.agents.load_policy``; the env is the checkpoint's saved ``env`` config -- the
+  one the export or checkpoint holds, else the run's ``config.json``
+  (:func:`find_config_json`) -- with randomization, pushes and noise at nominal)
+  rolled out in the MJX env, or a scripted reference (``--policy scripted``: both planners of
   :mod:`shc.scripted`; or ``--policy potential_field`` / ``--policy blind``) rolled
   out kinematically on the same layouts.
 * Commands come from the goal rule (:func:`shc.envs.commands.goal_command`) at a

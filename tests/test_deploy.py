@@ -635,6 +635,25 @@ def test_sim2sim_joystick_replay(g1_untrained):
         sim2sim_grid.main(["--checkpoint", "unused", "--joystick", "3", "--vx", "0.5",
                            "--yaw", "0"])
 
+    # NAME=DIR as shc.evaluate parses it: a folder whose name holds "=" is exported whole
+    # (the export took "3e-4/policy" of "runs/lr=3e-4/policy")
+    import shutil
+    import tempfile
+    seen = []
+
+    def stop(path, tmp):
+        seen.append(path)
+        raise RuntimeError("stop here")
+
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = os.path.join(tmp, "lr=3e-4", "policy")
+        shutil.copytree("training/locomotion/policy", folder)
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(sim2sim_grid, "export_checked", stop)
+            with pytest.raises(RuntimeError, match="stop here"):
+                sim2sim_grid.main(["--checkpoint", folder])
+    assert seen == [folder]
+
 
 def test_sim2sim_scenarios(g1_untrained):
     """``bench.sim2sim_scenarios``: C-MuJoCo trial i of a scenario is the runner's trial i,

@@ -244,7 +244,8 @@ class MujocoRunner:
         if "command_bounds" not in task:
             raise ValueError(f"{self.policy.path}'s metadata has no task.command_bounds (an "
                              "export older than the bounded goal rule of 2026-12-18); export "
-                             "it again with python -m shc.deploy.onnx_export")
+                             "it again: python -m shc.export --checkpoint DIR --out "
+                             "policy.onnx")
         self.cmd_bounds = tuple(tuple(float(b) for b in task["command_bounds"][k])
                                 for k in ("lin_x", "lin_y"))
         kinds = {v: k for k, v in obs_lib.KIND_NAMES.items()}

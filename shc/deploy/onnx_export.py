@@ -541,3 +541,7 @@ def main(argv=None) -> int:
         if not ok:
             return 1
     return 0
+
+
+if __name__ == "__main__":  # python -m shc.export is the documented entry point
+    raise SystemExit(main())
