@@ -143,6 +143,19 @@ def test_tangential_avoidance_at_45_degrees():
     assert _term("tangential_avoidance", q) == 1.0
 
 
+def test_tangential_avoidance_fades_in_below_tangential_v0():
+    """Head-on at speed s: 1 - min(1, s / v0) (v0 = 0.1 m/s), continuous at standstill
+    (the bare unit vector made it 1 at 0 m/s and 0 at 1e-5 m/s); v0 = 0: the paper's."""
+    eta = np.array([-1.0, 0.0, 0.0])
+    assert SETTINGS.tangential_v0 == 0.1
+    for speed, want in ((0.0, 1.0), (1e-5, 1.0 - 1e-4), (0.05, 0.5), (0.1, 0.0), (0.8, 0.0)):
+        q = _quantities(d_obs=1.0, eta=eta, base_vel_world=[speed, 0.0, 0.0])
+        assert _term("tangential_avoidance", q) == pytest.approx(want, abs=1e-6), speed
+    bare = dataclasses.replace(SETTINGS, tangential_v0=0.0)
+    q = _quantities(d_obs=1.0, eta=eta, base_vel_world=[1e-5, 0.0, 0.0])
+    assert _term("tangential_avoidance", q, bare) == pytest.approx(0.0, abs=1e-6)
+
+
 def test_cbf_cost_with_its_own_d_min_gamma_and_dt():
     """C_D = max(0, -(gamma h_D + dt eta.u)) / dt with h_D = D_obs - D_min (README)."""
     p = dataclasses.replace(SETTINGS, cbf_d_min=0.5, d_safe=0.8, cbf_gamma=0.1, ctrl_dt=0.01)

@@ -117,6 +117,11 @@ class RewardSettings:
     d_social: float = 1.2
     d_safe: float = 0.8
     comfort_range: float = 1.5
+    # m/s: tangential_avoidance's head-on part is v_hat . (-eta) scaled by
+    # min(1, |v| / tangential_v0), so a robot standing still does not flip between 1 and
+    # 0 with millimetre-per-second jitter (an addition: v_hat is undefined at v = 0;
+    # 0 = the bare unit vector)
+    tangential_v0: float = 0.1
     base_height_target: float = 0.75
     air_time_target: float = 0.3
     cbf_gamma: float = 0.05
@@ -188,7 +193,8 @@ def approach_acceleration(q, p):
 
 def tangential_avoidance(q, p):
     v = q.base_vel_world
-    v_hat = v / jnp.maximum(jnp.linalg.norm(v), 1e-6)
+    # v_hat, shrunk below tangential_v0: v / max(|v|, v0) = v_hat * min(1, |v| / v0)
+    v_hat = v / jnp.maximum(jnp.linalg.norm(v), max(p.tangential_v0, 1e-6))
     # d_obs_hat points from the obstacle to the robot (= eta), so -d_hat points at it.
     head_on = jnp.maximum(0.0, jnp.dot(v_hat, -q.eta))
     return jnp.where(_near(q, p), 1.0 - head_on, 1.0)
