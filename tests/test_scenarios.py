@@ -109,6 +109,22 @@ def test_narrow_corridor_is_the_way_through():
         assert not scenarios.free_path_exists(lay.replace(obstacles=plug), **kw), i
 
 
+def test_narrow_straight_line_runs_into_the_walls(layouts):
+    """The corridor's entrance is offset far enough that the straight start-goal line
+    touches a wing or a wall (robot axis 0-1.3 m) in every one of the 50 layouts: a
+    walk that does not step sideways cannot pass (with the old 0.3-0.8 m offset 13 of
+    the first 30 lines kept 0.25 m away, a body radius)."""
+    s = jnp.linspace(0.0, 1.0, 400)[:, None]
+    for i in range(NUM_KEYS):
+        lay = _one(layouts["narrow"], i)
+        start, goal = jnp.asarray(lay.start[:2]), jnp.asarray(lay.goal)
+        o = jax.tree.map(jnp.asarray, lay.obstacles)
+        pts = start + (goal - start) * s
+        d = jax.vmap(lambda p: jnp.min(geometry.segment_distance(
+            p, jnp.asarray(0.0), jnp.asarray(1.3), o)[0]))(pts)
+        assert float(jnp.min(d)) < 0.05, i
+
+
 def test_layout_feasibility_counts_blocked_layouts():
     """bench.layout_feasibility's shares against layouts whose answer is known: a narrow
     course as generated (passable for a 0.4 m disc, as the test above asserts) and the
@@ -227,7 +243,7 @@ def test_scenario_dimensions(layouts):
     assert np.all((length >= 2.5) & (length <= 4.0))
     axis_y = walls.mean(1)[:, 1] - layouts["narrow"].start[:, 1]
     # (axis turned by <= 0.1 rad about the entrance: its centre moves <= 0.2 m sideways)
-    assert np.all((np.abs(axis_y) > 0.3 - 0.21) & (np.abs(axis_y) < 0.8 + 0.21))
+    assert np.all((np.abs(axis_y) > 1.2 - 0.21) & (np.abs(axis_y) < 1.8 + 0.21))
     assert np.any(axis_y > 0) and np.any(axis_y < 0)
     assert np.all(layouts["narrow"].goal[:, 0] > (walls[:, 0, 0] + o.size[:, 0, 0]))
     # Entrance wings (box slots 2, 3): their outer ends 11.5-12.7 m from the axis, so

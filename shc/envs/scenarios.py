@@ -321,8 +321,12 @@ def narrow(key, slot_kinds=obs_lib.DEFAULT_SLOTS) -> Layout:
     * Start: (0, 0); start yaw towards the goal +- U(0.2) rad.
     * Corridor (4 box slots): clear width U(1.0, 1.4) m between the inner wall faces,
       length U(2.5, 4.0) m, entrance at x = U(1.8, 2.5) m; its axis is **offset
-      laterally** from the start by U(0.3, 0.8) m (random side) and turned by
-      U(-0.1, 0.1) rad. Walls: 2 boxes as long as the corridor, thickness U(0.1,
+      laterally** from the start by U(1.2, 1.8) m (random side) and turned by
+      U(-0.1, 0.1) rad, so the straight line from the start to the goal runs into a
+      wing or a wall in every trial: the robot has to step sideways into the corridor.
+      (Until 2026-12-18 the offset was U(0.3, 0.8) m and that line entered the corridor
+      0.1-0.25 m off its axis: walking straight, blind, fitted through in 13 of the 30
+      trials for a 0.25 m body radius.) Walls: 2 boxes as long as the corridor, thickness U(0.1,
       0.2) m, height U(1.4, 2.0) m. Entrance wings: 2 boxes (same thickness and
       height) perpendicular to the axis at the entrance, each U(11.0, 12.0) m long,
       running outwards from the inner faces (their outer ends 11.5-12.7 m from the
@@ -338,7 +342,7 @@ def narrow(key, slot_kinds=obs_lib.DEFAULT_SLOTS) -> Layout:
     dr = _Draw(key, len(slot_kinds))
     width, length = dr.u(1.0, 1.4), dr.u(2.5, 4.0)
     x0 = dr.u(1.8, 2.5)
-    offset = dr.sign() * dr.u(0.3, 0.8)
+    offset = dr.sign() * dr.u(1.2, 1.8)
     angle = dr.u(-0.1, 0.1)
     t = dr.u(0.05, 0.1)  # half thickness
     hz = dr.u(0.7, 1.0)  # half height
@@ -464,7 +468,7 @@ def cluttered(key, slot_kinds=obs_lib.DEFAULT_SLOTS) -> Layout:
 
 
 def ablation(key, slot_kinds=obs_lib.DEFAULT_SLOTS) -> Layout:
-    """Ablation course (the paper's Table I / Fig. 3): a 6 m task space with random static
+    """Ablation course (the paper's Table II / Fig. 3): a 6 m task space with random static
     obstacles.
 
     * Start: (0, 0); goal: (6.0, U(-0.2, 0.2)); start yaw towards the goal +- U(0.2).
@@ -565,7 +569,7 @@ def dynamic(key, slot_kinds=obs_lib.DEFAULT_SLOTS) -> Layout:
 
 SCENARIOS = {"suspended": suspended, "narrow": narrow, "cluttered": cluttered,
              "dynamic": dynamic, "ablation": ablation}
-PAPER_SCENARIOS = ("suspended", "narrow", "cluttered", "dynamic")  # Table II (success rates)
+PAPER_SCENARIOS = ("suspended", "narrow", "cluttered", "dynamic")  # Table III (success rates)
 
 
 def _check_name(name: str) -> None:
