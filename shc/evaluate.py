@@ -161,13 +161,14 @@ def eval_env_config(env_cfg: ml_collections.ConfigDict, num_steps: int):
 
 
 def eval_params(env, goal_speed: float = DEFAULT_GOAL_SPEED):
-    """Env params at nominal (no randomization, pushes or noise), fixed goal speed."""
+    """Env params at nominal (no randomization, pushes or noise; the LiDAR scan from row
+    0 of its pattern), fixed goal speed."""
     p = env.default_params()
     one = jnp.array([1.0, 1.0])
     p = p.replace(friction=one, mass_scale=one, torso_mass_add=jnp.zeros(2),
                   armature_scale=one, frictionloss_scale=one, kp_scale=one, kd_scale=one,
                   init_qpos_noise=jnp.array(0.0), push_vel=jnp.array(0.0),
-                  noise_level=jnp.array(0.0),
+                  noise_level=jnp.array(0.0), lidar_random_phase=jnp.array(False),
                   goal_speed=jnp.array([goal_speed, goal_speed], jnp.float32))
     if p.lidar is not None and hasattr(p.lidar, "noise_free"):
         p = p.replace(lidar=p.lidar.noise_free())

@@ -39,7 +39,9 @@ def test_env_point_cloud_matches_mj_multiray(lidar_env):
         active=o.active.at[jnp.array([box, cyl, sph])].set(True))
     layout = scenarios.Layout(obstacles=o, start=jnp.array([0.0, 0.0, 0.3]),
                               goal=jnp.array([5.0, 0.0]), joystick=jnp.asarray(False))
-    s = jax.jit(env.reset_to_layout)(p, jax.random.PRNGKey(0), layout)
+    reset = jax.jit(env.reset_to_layout)
+    s = reset(p, jax.random.PRNGKey(0), layout)
+    start = int(s.info.lidar_index) - 512  # the window the first scan fired (random phase)
     pts, mask = np.asarray(s.obs["lidar"]), np.asarray(s.obs["lidar_mask"])
     # The same scene in C MuJoCo.
     m = env.mj_model
@@ -52,7 +54,7 @@ def test_env_point_cloud_matches_mj_multiray(lidar_env):
     site = env.info.lidar_site_id
     origin, rot = d.site_xpos[site].copy(), d.site_xmat[site].reshape(3, 3)
     from shc.lidar import pattern as pattern_lib
-    dirs = np.asarray(pattern_lib.directions(env._lidar.pattern, jnp.asarray(0), 512))
+    dirs = np.asarray(pattern_lib.directions(env._lidar.pattern, jnp.asarray(start), 512))
     world_dirs = (rot @ dirs.T).T
     dist = np.zeros(512)
     gid = np.zeros(512, np.int32)
@@ -68,5 +70,14 @@ def test_env_point_cloud_matches_mj_multiray(lidar_env):
     np.testing.assert_allclose(world, origin + world_dirs[mask] * dist[mask, None], atol=2e-4)
     # The scene's obstacles are seen, not only the floor.
     assert np.isin(gid[ref_hit], env.info.obstacle_geom_ids).sum() > 10
-    # The rolling window advanced by n_rays.
-    assert int(s.info.lidar_index) == 512
+    # Training params: the first window starts at a random multiple of n_rays (the
+    # rolling window then advanced by n_rays); evaluation's fixed phase: at row 0.
+    T = env._lidar.pattern.length
+    starts = [int(reset(p, jax.random.PRNGKey(k), layout).info.lidar_index) - 512
+              for k in range(4)]
+    assert all(st % 512 == 0 and 0 <= st < T for st in starts), starts
+    assert len(set(starts)) > 1, starts
+    fixed = p.replace(lidar_random_phase=jnp.array(False))
+    assert int(reset(fixed, jax.random.PRNGKey(0), layout).info.lidar_index) == 512
+    from shc import evaluate
+    assert not bool(evaluate.eval_params(env).lidar_random_phase)

@@ -384,7 +384,9 @@ def describe(meta: Mapping, networks, obs_clip: float, with_robot: bool = True) 
                          "range (a group without one: zero point, mask False)"),
             "window": "step k fires rows (k * n_rays) mod T ... of the pattern table "
                       "(T = 800000 for mid360; mujoco_lidar/scan_mode/mid360.npy: azimuth, "
-                      "elevation in radians); k = 0 at the episode start",
+                      "elevation in radians); k = 0 at the episode start (as evaluation "
+                      "runs; training starts each episode at a random multiple of n_rays, "
+                      "EnvParams.lidar_random_phase)",
             "returns": "ground plane and obstacles (the robot is self-filtered)"
                        + ("; robot links except the torso occlude" if lcfg.get("self_occlusion")
                           else ""),

@@ -74,6 +74,14 @@ class LidarObs:
     def sample_mount(self, params: sensor.SensorParams, key):
         return sensor.sample_mount_perturbation(params, key)
 
+    def sample_phase(self, random: jax.Array, key) -> jax.Array:
+        """Row of the pattern the episode's first scan window starts at (i32 []): a
+        random multiple of ``n_rays`` below the table length when ``random`` (the
+        sensor's scan is not synchronized with the episode), else 0."""
+        windows = max(self.pattern.length // self.n, 1)
+        k = jax.random.randint(key, (), 0, windows)
+        return jnp.where(random, k * self.n, 0).astype(jnp.int32)
+
     def observe(self, params: sensor.SensorParams, key, data, info):
         g = obstacle_geoms(info.obstacles, self._kinds)
         occ = None

@@ -124,6 +124,10 @@ class EnvParams:
     # steps between joystick resamples; <= 0: the reset's command is kept
     cmd_resample: jax.Array = struct.field(default_factory=lambda: jnp.array(250))
     goal_speed: jax.Array = struct.field(default_factory=lambda: jnp.array([0.5, 1.0]))
+    # True: each episode's first LiDAR window starts at a random multiple of n_rays in
+    # the pattern table (LidarObs.sample_phase); False (evaluation, the C-MuJoCo
+    # runner): at row 0. Until 2026-12-18 training started every episode at row 0.
+    lidar_random_phase: jax.Array = struct.field(default_factory=lambda: jnp.array(True))
     difficulty: jax.Array = struct.field(default_factory=lambda: jnp.array(1.0))
     lidar: object = None  # shc.lidar sensor params (when enabled)
 
@@ -458,7 +462,9 @@ class NavEnv:
             prev_qvel=jnp.zeros(NU), prev_base_vel=jnp.zeros(3),
             history=jnp.zeros((self.cfg.history_length, self.proprio_size)),
             feet_air_time=jnp.zeros(2), last_contact=jnp.ones(2, bool),
-            lidar_index=jnp.zeros((), jnp.int32),
+            lidar_index=(jnp.zeros((), jnp.int32) if self._lidar is None else
+                         self._lidar.sample_phase(params.lidar_random_phase,
+                                                  jax.random.fold_in(k_lidar, 1))),
             lidar_mount=None if self._lidar is None else self._lidar.sample_mount(params.lidar, k_lidar),
         )
         # The first frame is observed with noise too (its own key: the six above keep
