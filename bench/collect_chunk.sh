@@ -38,7 +38,9 @@ elif [ -f "$F/jaxcache.tgz" ]; then
   echo "jaxcache.tgz is truncated: .carry/jaxcache.tgz kept" >&2
 fi
 rm -rf runs/"$R" && mkdir -p runs && mv /tmp/collect_"$R" runs/"$R"
-if [ -f "$F/policy_$R.tgz" ]; then  # sent apart
+if [ -f "$F/policy_$R.tgz" ] && ! gzip -t "$F/policy_$R.tgz" 2>/dev/null; then
+  echo "$F/policy_$R.tgz is truncated: training/$R/policy kept" >&2
+elif [ -f "$F/policy_$R.tgz" ]; then  # sent apart
   tar xzf "$F/policy_$R.tgz" -C runs/"$R"
   cp runs/"$R"/policy/policy.* training/"$R"/policy/ && chmod u+w training/"$R"/policy/policy.*
 else
@@ -52,15 +54,10 @@ PYTHONPATH=. python3 -c 'import sys; from shc.train import close_killed_chunk as
 src=runs/"$R"/chunks.jsonl
 [ -f "$src" ] || { echo "no chunk line came back (chunks.jsonl, chunk_partial.json)" >&2; src=/dev/null; }
 touch training/"$R"/log.jsonl
-python3 - "$src" "training/$R/log.jsonl" <<'PY'
-import json, sys
-src, dst = sys.argv[1:]
-key = lambda l: (json.loads(l)["date"], json.loads(l)["start_step"])
-have = {key(l) for l in open(dst) if l.strip()}
-new = [l for l in open(src) if l.strip() and key(l) not in have]
-open(dst, "a").writelines(new)
-print(f"{len(new)} new chunk line(s) in {dst}")
-PY
+# new chunks appended; a killed chunk's stale line that this copy extends replaced
+PYTHONPATH=. python3 -c 'import sys; from shc.train import merge_chunk_lines as m
+a, r = m(sys.argv[1], sys.argv[2])
+print(f"{a} new chunk line(s), {r} extended, in {sys.argv[2]}")' "$src" "training/$R/log.jsonl"
 n=$(grep -c . training/"$R"/log.jsonl)
 if [ -f "$F/train_$R.log" ]; then
   out=bench/results/$(date -u +%F)_${CARD}_train_${R}_chunk${n}.log

@@ -26,20 +26,35 @@ OUT=${OUT:-/tmp/out}
 NAME=${NAME:-p3o_cbf}
 VARIANT=${VARIANT:-$NAME}
 SECS=${SECS:-480}
+case "$SECS" in ''|*[!0-9]*|0) echo "error: SECS=$SECS must be a whole number of seconds > 0" \
+  "(timeout 0 would mean no limit)" >&2; exit 2 ;; esac
 RUN=runs/$NAME
 mkdir -p "$OUT" "$RUN"
 source bench/jaxcache.sh && jaxcache_restore
+restore_run() {  # $1: run name, $2: its folder. Unpacked beside it, moved in only when
+  # whole: a failed unpack (a part missing) must not leave a broken checkpoint that the
+  # next call on this warm machine would take for the run's own
+  local st="runs/.restore_$1"
+  rm -rf "$st" && mkdir -p "$st" || return 1
+  if cat .carry/"$1".tgz.* | tar xz -C "$st"; then
+    rm -rf "$2" && mv "$st" "$2"
+  else
+    rm -rf "$st"; return 1
+  fi
+}
 if [ ! -d "$RUN/checkpoints" ] && ls .carry/"$NAME".tgz.* >/dev/null 2>&1; then
-  cat .carry/"$NAME".tgz.* | tar xz -C "$RUN" \
+  restore_run "$NAME" "$RUN" \
     || { echo "error: restoring $RUN from .carry/$NAME.tgz.* failed (a part missing?)" >&2; exit 3; }
   echo "restored $RUN from .carry"
 fi
 INIT_ARGS=()
 if [ -n "${INIT_FROM:-}" ] && [ -e "$INIT_FROM/policy.msgpack" ]; then
   INIT_ARGS=(--config.train.init_from="$INIT_FROM")  # a policy export (e.g. the committed one)
+elif [ -n "${INIT_FROM:-}" ] && [ -d "$RUN/checkpoints" ]; then
+  echo "INIT_FROM=$INIT_FROM ignored: $RUN resumes its own checkpoint"
 elif [ -n "${INIT_FROM:-}" ]; then  # warm start a new run from another run (staged training)
   if [ ! -d "runs/$INIT_FROM/checkpoints" ]; then
-    mkdir -p "runs/$INIT_FROM" && cat .carry/"$INIT_FROM".tgz.* | tar xz -C "runs/$INIT_FROM" \
+    restore_run "$INIT_FROM" "runs/$INIT_FROM" \
       || { echo "error: restoring runs/$INIT_FROM from .carry failed" >&2; exit 3; }
     echo "restored runs/$INIT_FROM from .carry"
   fi
@@ -60,8 +75,9 @@ case "${INIT_FROM:-}" in "$RUN/policy"*) ;; *) rm -rf "$RUN/policy" ;; esac
 send_parts() {  # $1: a folder of $NAME.tgz.* parts; they replace those in $OUT
   local keep f
   keep=$(ls "$1")
-  # copied in full under temporary names in $OUT first, then renamed (atomic within one
-  # folder, and all together: a kill cannot leave a new part beside an old one's set)
+  # copied in full under temporary names in $OUT first, then renamed one by one (each
+  # rename is atomic; a kill between two renames -- a moment -- can leave a new part
+  # beside an old set, which collect_chunk.sh refuses: its tar check fails first)
   for f in $keep; do cp "$1/$f" "$OUT/.$f.tmp" || return 1; done
   for f in $keep; do mv -f "$OUT/.$f.tmp" "$OUT/$f"; done
   for f in "$OUT/$NAME".tgz.*; do  # parts of an earlier, bigger pack
@@ -98,7 +114,7 @@ mirror_loop() {
 rm -f /tmp/mirror_stop
 mirror_loop &
 MIRROR_PID=$!
-timeout -s TERM -k 90 "$SECS" python3 -m shc.train --config "configs/g1.py:$VARIANT" \
+timeout --preserve-status -s TERM -k 90 "$SECS" python3 -m shc.train --config "configs/g1.py:$VARIANT" \
   --workdir "$RUN" --config.train.checkpoint_every_minutes=2 \
   --config.train.checkpoint_env_state=False --config.train.keep_checkpoints=1 \
   --config.train.export_critics=True \
@@ -106,7 +122,9 @@ timeout -s TERM -k 90 "$SECS" python3 -m shc.train --config "configs/g1.py:$VARI
   | grep --line-buffered -v -i warp | tee -a "$OUT/train_$NAME.log"
 rc=${PIPESTATUS[0]}
 touch /tmp/mirror_stop && wait "$MIRROR_PID"  # the loop ends after its current pack
-if [ "$rc" -ne 0 ] && [ "$rc" -ne 124 ]; then  # 124: timeout's SIGTERM, the normal stop
+# --preserve-status: the trainer's own exit code (0 after its SIGTERM stop; a crash in
+# the final checkpoint or export is not hidden behind timeout's 124)
+if [ "$rc" -ne 0 ]; then
   echo "error: the trainer exited with $rc; no final pack (the mirror's parts, if any," \
        "are the last good checkpoint)" >&2
   ls -la "$OUT"
@@ -117,7 +135,8 @@ fi
 rm -rf "runs/.pack_$NAME" && mkdir -p "runs/.pack_$NAME"  # staged: the mirror's parts
 tar czf - -C "$RUN" --exclude=./policy . | split -b 15m - "runs/.pack_$NAME/$NAME.tgz." \
   && send_parts "runs/.pack_$NAME" && rm -rf "runs/.pack_$NAME"  # the mirror's stay till then
-[ -d "$RUN/policy" ] && tar czf "$OUT/policy_$NAME.tgz" -C "$RUN" policy
+[ -d "$RUN/policy" ] && tar czf "$OUT/.policy_$NAME.tgz.tmp" -C "$RUN" policy \
+  && mv -f "$OUT/.policy_$NAME.tgz.tmp" "$OUT/policy_$NAME.tgz"  # whole, or not there
 [ -f "$RUN/chunks.jsonl" ] && cp "$RUN/chunks.jsonl" "$OUT/chunks_$NAME.jsonl"
 jaxcache_save
 ls -la "$OUT"

@@ -182,6 +182,46 @@ def append_chunk_record(path: str, record: dict) -> None:
 CHUNK_PARTIAL = "chunk_partial.json"  # this chunk's line as of its last checkpoint
 
 
+def merge_chunk_lines(src: str, dst: str) -> tuple[int, int]:
+    """Bring the chunk lines of ``src`` (a run's ``chunks.jsonl``) into ``dst`` (the
+    committed ``training/<run>/log.jsonl``); returns (appended, replaced).
+
+    A chunk is keyed by (date, start_step). A new key is appended. A key ``dst`` has
+    with a smaller ``end_step`` replaces that line in place: a killed call sent back the
+    run as of an older checkpoint than the warm machine kept, and the next call's copy
+    of the same chunk reaches further (without this the log skipped the steps between).
+    Anything else of ``src`` is in ``dst`` already. ``dst`` is rewritten whole
+    (``checkpoint.atomic_write``) when a line is replaced."""
+    from shc.agents.checkpoint import atomic_write
+
+    def key(r):
+        return (r.get("date"), r.get("start_step"))
+
+    with open(dst) if os.path.exists(dst) else open(os.devnull) as f:
+        have = [x for x in f if x.strip()]
+    index = {key(json.loads(x)): i for i, x in enumerate(have)}
+    appended, replaced = [], 0
+    with open(src) as f:
+        for x in f:
+            if not x.strip():
+                continue
+            r = json.loads(x)
+            line = x if x.endswith("\n") else x + "\n"
+            i = index.get(key(r))
+            if i is None:
+                index[key(r)] = len(have) + len(appended)
+                appended.append(line)
+            elif i < len(have) and int(json.loads(have[i]).get("end_step", -1)) < int(
+                    r.get("end_step", -1)):
+                have[i], replaced = line, replaced + 1
+    if replaced:
+        atomic_write(dst, "".join(have + appended))
+    elif appended:
+        with open(dst, "a") as f:
+            f.writelines(appended)
+    return len(appended), replaced
+
+
 def close_killed_chunk(workdir: str, resumed_step: int | None, log=print) -> dict | None:
     """Append the line of a chunk that was killed before its end to ``chunks.jsonl``.
 
@@ -198,8 +238,8 @@ def close_killed_chunk(workdir: str, resumed_step: int | None, log=print) -> dic
         return None
     with open(path) as f:
         rec = json.load(f)
-    os.remove(path)
     if resumed_step is None:
+        os.remove(path)
         log(f"{path}: a killed chunk's line without any checkpoint to resume; dropped")
         return None
     rec["killed"] = True
@@ -218,7 +258,8 @@ def close_killed_chunk(workdir: str, resumed_step: int | None, log=print) -> dic
         append_chunk_record(log_path, rec)
         log(f"the previous chunk (steps {rec['start_step']} -> {rec['end_step']}) was killed "
             "before its end: its line, as of that checkpoint, appended to chunks.jsonl")
-    return rec
+    os.remove(path)  # after the append: a kill in between leaves the partial (same key: no
+    return rec       # second line on the next launch), not neither
 
 
 class _StopFlag:
