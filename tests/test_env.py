@@ -507,6 +507,10 @@ def test_reset_step_shapes_and_determinism(g1_env, g1_fns):
         assert s1.obs[k].shape == (2,) + tuple(shape)
     assert spec["proprio"][0] == (10, 129)
     assert s1.cost.shape == (2, len(g1_env.cost_names))
+    # The reset's feet stand in contact with no air time (the first frame measures no
+    # contact force; taken as lift-off, both feet "touched down" on the first step).
+    assert np.all(np.asarray(s1.info.last_contact))
+    np.testing.assert_array_equal(s1.info.feet_air_time, 0.0)
     act = 0.1 * jax.random.normal(jax.random.PRNGKey(1), (2, 29))
     t1, t2 = step(p, s1, act), step(p, s2, act)
     for a, b in zip(jax.tree.leaves(t1), jax.tree.leaves(t2)):

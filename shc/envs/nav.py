@@ -638,9 +638,11 @@ class NavEnv:
             jnp.clip(g_d, -10.0, 10.0)[None]])
         obs = {"proprio": history.astype(jnp.float32),
                "privileged": privileged.astype(jnp.float32)}
-        new_info = info.replace(history=history, prev_qvel=jv, prev_base_vel=v_smooth,
-                                feet_air_time=jnp.where(contact, 0.0, air),
-                                last_contact=contact)
+        new_info = info.replace(history=history, prev_qvel=jv, prev_base_vel=v_smooth)
+        if not first:  # the reset's feet stay in contact with no air time (the first frame
+            # has no contact forces: counted, both feet had a touchdown on the first step)
+            new_info = new_info.replace(feet_air_time=jnp.where(contact, 0.0, air),
+                                        last_contact=contact)
         if self._lidar is not None:
             lidar_key = key if key is not None else info.rng
             lo, new_info = self._lidar.observe(params.lidar, lidar_key, data, new_info)
