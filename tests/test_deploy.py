@@ -110,6 +110,21 @@ def test_export_parity_g1(g1_export):
     assert max_a < 1e-5 and max_h < 1e-5, (max_a, max_h)
 
 
+def test_onnx_policy_reads_a_float_mask_as_the_jax_policy_does(g1_export):
+    """Any nonzero mask value marks a valid point in the JAX policy; OnnxPolicy read a
+    float mask as > 0.5, so a mask of 0.3 dropped points the JAX policy kept."""
+    ckpt, onnx_path = g1_export
+    policy_fn, params, carry = ckpt_lib.load_policy(ckpt)
+    pol = OnnxPolicy(onnx_path)
+    rng = np.random.default_rng(3)
+    obs = onnx_export.random_obs(pol.observation_shapes, rng, 1)
+    valid = np.asarray(obs["lidar_mask"], bool)
+    obs["lidar_mask"] = np.where(valid, 0.3, 0.0).astype(np.float32)
+    full = dict(obs, lidar_mask=valid, privileged=np.zeros(84, np.float32))
+    a_j, _ = jax.jit(policy_fn)(params, carry, full)
+    np.testing.assert_allclose(pol(obs), np.asarray(a_j), atol=1e-5)
+
+
 @pytest.mark.parametrize("activation", ["relu", "tanh", "silu", "gelu"])
 def test_export_parity_toy_activations(tmp_path, activation):
     from shc.envs import toy
@@ -133,6 +148,7 @@ def test_export_json_describes_inputs(g1_export):
     assert meta["input_order"] == ["proprio", "lidar", "lidar_mask", "gru_state"]
     layout = {f["name"]: (f["start"], f["stop"]) for f in meta["inputs"][0]["frame_layout"]}
     assert layout["joint_pos"] == (0, 29) and layout["command"] == (126, 129)
+    assert meta["inputs"][0]["history_at_episode_start"] == "the first frame repeated in all rows"
     assert meta["control"]["rate_hz"] == pytest.approx(50.0)
     assert meta["control"]["action_scale"] == 0.5
     assert meta["lidar"]["n_rays"] == N_RAYS and meta["lidar"]["pattern"] == "mid360"

@@ -7,8 +7,9 @@ Architecture (paper, "Network Inputs and Architecture"):
   then masked max- and mean-pooling over the valid points (``"lidar_mask"``;
   a frame without valid points pools to zeros), then a dense layer to a
   ``lidar_embed``-d (64) embedding (frames are encoded a time step, at most
-  ``encoder_chunk`` frames, at a time in a rematerialized scan: the per-point
-  features never exist for a whole minibatch) -- followed by a GRU (``gru_size``, ~128)
+  ``encoder_chunk`` frames, at a time in a scan, rematerialized with
+  ``remat_encoder=True`` -- the G1 config's setting, off by default -- so the
+  per-point features never exist for a whole minibatch) -- followed by a GRU (``gru_size``, ~128)
   that runs across env steps. The GRU carry is reset to zeros at every step
   whose ``first`` flag is set (the first observation of an episode).
 * **Actor**: ``concat(GRU output, flattened proprio history)`` -> MLP -> mean of
@@ -84,7 +85,7 @@ class _ChunkStep(nn.Module):
 
 class ChunkedPointEncoder(nn.Module):
     """:class:`PointEncoder` over a time-major sequence, a slice of frames at a time
-    (``lax.scan``, rematerialized).
+    (``lax.scan``; each step rematerialized when ``remat``, off by default).
 
     The per-point features of all frames of a minibatch do not fit a GPU
     (24 steps x 1,024 envs x 4,000 points x 192 features is 75 GB in f32); encoding
@@ -94,8 +95,8 @@ class ChunkedPointEncoder(nn.Module):
     ``j, j + k, j + 2k, ...``), so the batch axis is never cut into blocks: a batch
     sharded over D devices stays sharded the same way and no device needs another's
     frames, provided D divides ``b / k`` (``b`` frames per time step, ``k`` the
-    smallest divisor of ``b`` with ``b / k <= chunk``; true for the power-of-two env
-    counts; otherwise XLA all-gathers the slices). Same math and same parameters as
+    smallest divisor of ``b`` with ``b / k <= chunk``; true for power-of-two env counts
+    with ``chunk >= D``; otherwise XLA all-gathers the slices). Same math and same parameters as
     :class:`PointEncoder` (under ``enc``).
     """
     hidden: Sequence[int]
@@ -175,9 +176,10 @@ class PointEncoder(nn.Module):
     kernel in Pallas interpret mode on any backend: tests). The fused kernel needs
     the ELU activation. The parameter tree depends on neither ``dtype`` nor ``impl``.
 
-    In bfloat16 the two differ: the XLA path rounds the points themselves (1.6 cm at
-    8 m) and every layer's inputs to bfloat16, the fused kernel keeps layer 1 and the
-    ELUs in float32 (rounding the inputs of layers >= 2); on 8 x 64 points in +-8 m
+    In bfloat16 the two differ: the XLA path rounds the points themselves (half a
+    bfloat16 step: up to 1.6 cm below 8 m, 3.1 cm at 8-16 m, 12.5 cm near 40 m) and
+    every layer's inputs to bfloat16, the fused kernel keeps layer 1 and the ELUs in
+    float32 (rounding the inputs of layers >= 2); on 8 x 64 points in +-8 m
     their outputs differ by ~3e-3 of their range. A policy trained with ``"pallas"``
     in bfloat16 is evaluated off the GPU by the XLA path, i.e. with slightly other
     numerics (the committed G1 runs trained with ``"xla"``)."""

@@ -333,7 +333,10 @@ def describe(meta: Mapping, networks, obs_clip: float, with_robot: bool = True) 
     inputs = [{"name": "proprio", "shape": ["batch", H, P], "dtype": "float32",
                "description": f"proprioception history: {H} frames, oldest first (row "
                               f"{H - 1} is the current step); raw (un-normalized) values, "
-                              "the normalizer is folded into the graph",
+                              "the normalizer is folded into the graph; at an episode "
+                              "start every row holds the first frame (as in training), "
+                              "not zeros",
+               "history_at_episode_start": "the first frame repeated in all rows",
                "history_length": H, "frame_size": P,
                "frame_layout": _proprio_layout(P, A)}]
     outputs = [{"name": "action", "shape": ["batch", A], "dtype": "float32",

@@ -106,7 +106,7 @@ class OnnxPolicy:
                        if n == "proprio" else ""))
             dtype = np.bool_ if n == "lidar_mask" else np.float32
             if n == "lidar_mask" and x.dtype != np.bool_:
-                x = x > 0.5 if np.issubdtype(x.dtype, np.floating) else x != 0
+                x = x != 0  # as the JAX policy reads it (any nonzero value is valid)
             if not np.all(np.isfinite(x)) and n != "lidar_mask":
                 raise PolicyInputError(f"observation {n!r} has non-finite values")
             feed[n] = np.ascontiguousarray(x if batched else x[None], dtype=dtype)
