@@ -258,8 +258,10 @@ def close_killed_chunk(workdir: str, resumed_step: int | None, log=print) -> dic
         append_chunk_record(log_path, rec)
         log(f"the previous chunk (steps {rec['start_step']} -> {rec['end_step']}) was killed "
             "before its end: its line, as of that checkpoint, appended to chunks.jsonl")
-    os.remove(path)  # after the append: a kill in between leaves the partial (same key: no
-    return rec       # second line on the next launch), not neither
+    # Removed after the append: a kill in between leaves the partial, which the next
+    # launch finds already appended (same key, no second line) -- never neither.
+    os.remove(path)
+    return rec
 
 
 class _StopFlag:
