@@ -560,6 +560,9 @@ def make_learner(env, cfg, mesh=None) -> Learner:
                                                              eps=adv_eps, std_min=cost_std_min)
         if mask_absent:
             adv_c_n, mu_c = losses.mask_absent_costs(traj["cost"], adv_c_n, mu_c)
+        # J_C from every row's cost, time-out rows included (their costs are real; only
+        # their advantages are unknown in drop mode, hence weight 0 in the statistics
+        # above and in the losses)
         violation = losses.constraint_violation(traj["cost"], limit_j, gamma_c)
         lagrange = state.lagrange
         if algo == "ppo_lag":
