@@ -311,12 +311,17 @@ def trial_params(env_params, n: int):
     return jax.tree.map(lambda x: jnp.broadcast_to(x, (n, *jnp.shape(x))), env_params)
 
 
+def joystick_steps(seconds: float, ctrl_dt: float) -> int:
+    """Control steps of a joystick episode of ``seconds`` (at least one)."""
+    return max(1, int(round(seconds / float(ctrl_dt))))
+
+
 def joystick_batch(env_cfg, trials: int, seed: int, seconds: float):
     """What ``trials`` flat-ground joystick trials of ``seconds`` need: ``(env,
     num_steps, layouts, reset_keys)``, the env's time-out beyond the episode."""
     from shc.envs import nav
 
-    num_steps = max(1, int(round(seconds / float(env_cfg.ctrl_dt))))
+    num_steps = joystick_steps(seconds, env_cfg.ctrl_dt)
     env = nav.NavEnv(eval_env_config(env_cfg, num_steps))
     keys = scen.joystick_keys(seed, trials)
     layouts = jax.vmap(lambda k: scen.joystick_layout(k, env.slot_kinds))(keys)
@@ -666,8 +671,8 @@ def evaluate(policies: Sequence[Policy], scenarios: Sequence[str], *, trials: in
                      "scenarios": list(scenarios),
                      "joystick_trials": int(joystick_trials),
                      # the length that ran: whole control steps (joystick_batch)
-                     "joystick_time_s": max(1, int(round(joystick_seconds / float(
-                         env_cfg.ctrl_dt)))) * float(env_cfg.ctrl_dt),
+                     "joystick_time_s": joystick_steps(joystick_seconds, env_cfg.ctrl_dt)
+                     * float(env_cfg.ctrl_dt),
                      "joystick_settle_s": JOYSTICK_SETTLE_S,
                      "unsafe_distance": metrics_lib.UNSAFE_DISTANCE,
                      "comfort_distance": metrics_lib.COMFORT_DISTANCE},

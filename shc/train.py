@@ -182,6 +182,11 @@ def append_chunk_record(path: str, record: dict) -> None:
 CHUNK_PARTIAL = "chunk_partial.json"  # this chunk's line as of its last checkpoint
 
 
+def _chunk_key(record: dict) -> tuple:
+    """What identifies a chunk's line: (date, start_step)."""
+    return (record.get("date"), record.get("start_step"))
+
+
 def merge_chunk_lines(src: str, dst: str) -> tuple[int, int]:
     """Bring the chunk lines of ``src`` (a run's ``chunks.jsonl``) into ``dst`` (the
     committed ``training/<run>/log.jsonl``); returns (appended, replaced).
@@ -194,12 +199,9 @@ def merge_chunk_lines(src: str, dst: str) -> tuple[int, int]:
     (``checkpoint.atomic_write``) when a line is replaced."""
     from shc.agents.checkpoint import atomic_write
 
-    def key(r):
-        return (r.get("date"), r.get("start_step"))
-
     with open(dst) if os.path.exists(dst) else open(os.devnull) as f:
         have = [x for x in f if x.strip()]
-    index = {key(json.loads(x)): i for i, x in enumerate(have)}
+    index = {_chunk_key(json.loads(x)): i for i, x in enumerate(have)}
     appended, replaced = [], 0
     with open(src) as f:
         for x in f:
@@ -207,9 +209,9 @@ def merge_chunk_lines(src: str, dst: str) -> tuple[int, int]:
                 continue
             r = json.loads(x)
             line = x if x.endswith("\n") else x + "\n"
-            i = index.get(key(r))
+            i = index.get(_chunk_key(r))
             if i is None:
-                index[key(r)] = len(have) + len(appended)
+                index[_chunk_key(r)] = len(have) + len(appended)
                 appended.append(line)
             elif i < len(have) and int(json.loads(have[i]).get("end_step", -1)) < int(
                     r.get("end_step", -1)):
@@ -252,9 +254,8 @@ def close_killed_chunk(workdir: str, resumed_step: int | None, log=print) -> dic
     have = set()
     if os.path.exists(log_path):
         with open(log_path) as f:
-            have = {(r.get("date"), r.get("start_step"))
-                    for r in (json.loads(x) for x in f if x.strip())}
-    if (rec.get("date"), rec.get("start_step")) not in have:
+            have = {_chunk_key(json.loads(x)) for x in f if x.strip()}
+    if _chunk_key(rec) not in have:
         append_chunk_record(log_path, rec)
         log(f"the previous chunk (steps {rec['start_step']} -> {rec['end_step']}) was killed "
             "before its end: its line, as of that checkpoint, appended to chunks.jsonl")

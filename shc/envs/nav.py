@@ -117,8 +117,9 @@ class EnvParams:
     noise_ang_vel: jax.Array = struct.field(default_factory=lambda: jnp.array(0.2))
     noise_gravity: jax.Array = struct.field(default_factory=lambda: jnp.array(0.05))
     noise_height: jax.Array = struct.field(default_factory=lambda: jnp.array(0.02))
-    cmd_lin_x: jax.Array = struct.field(default_factory=lambda: jnp.array([-0.6, 1.0]))
-    cmd_lin_y: jax.Array = struct.field(default_factory=lambda: jnp.array([-0.5, 0.5]))
+    # joystick ranges (m/s); the goal rule's velocity bounds are the same numbers
+    cmd_lin_x: jax.Array = struct.field(default_factory=lambda: jnp.array(cmd_lib.GOAL_LIN_X))
+    cmd_lin_y: jax.Array = struct.field(default_factory=lambda: jnp.array(cmd_lib.GOAL_LIN_Y))
     cmd_yaw: jax.Array = struct.field(default_factory=lambda: jnp.array([-1.0, 1.0]))
     cmd_zero_prob: jax.Array = struct.field(default_factory=lambda: jnp.array(0.1))
     # steps between joystick resamples; <= 0: the reset's command is kept
