@@ -111,13 +111,17 @@ def _progress_line(step, total, env_steps, sps, eta, m, cost_names) -> str:
     if m.get("episode_end/joystick", 0) > 0:  # falls of the joystick episodes' ends
         parts.append(f"joystick falls "
                      f"{g('episode_end/joystick_fall') / g('episode_end/joystick'):.2f}")
+    if m.get("episode_end/blocked", 0) > 0:  # goals reached past an obstacle on the line
+        parts.append(f"blocked success "
+                     f"{g('episode_end/blocked_success') / g('episode_end/blocked'):.2f}")
     return " | ".join(parts)
 
 
 # Metrics of the chunk log (``<workdir>/chunks.jsonl``): the last logged value of each.
 CHUNK_METRICS = ("rollout/reward", "episode/return", "episode/length", "episode_end/success",
                  "episode_end/collision", "episode_end/fall", "episode_end/joystick",
-                 "episode_end/joystick_fall", "curriculum/level_mean",
+                 "episode_end/joystick_fall", "episode_end/blocked",
+                 "episode_end/blocked_success", "curriculum/level_mean",
                  "curriculum/success_rate", "train/action_std", "train/learning_rate")
 
 

@@ -153,6 +153,7 @@ class EnvInfo:
     command: jax.Array  # [3]
     goal: jax.Array  # [2]
     goal_directed: jax.Array  # bool
+    blocked: jax.Array  # bool: a static obstacle on the straight start-goal line
     goal_speed: jax.Array
     obstacles: obs_lib.Obstacles
     sys: SysParams
@@ -458,7 +459,8 @@ class NavEnv:
         command = jnp.where(goal_directed, gcmd, joy)
         info = EnvInfo(
             rng=k_rng, step=jnp.zeros((), jnp.int32), command=command, goal=layout.goal,
-            goal_directed=goal_directed, goal_speed=speed, obstacles=layout.obstacles, sys=sys,
+            goal_directed=goal_directed, blocked=scenarios.path_blocked(layout),
+            goal_speed=speed, obstacles=layout.obstacles, sys=sys,
             last_act=jnp.zeros(NU), last_last_act=jnp.zeros(NU),
             prev_qvel=jnp.zeros(NU), prev_base_vel=jnp.zeros(3),
             history=jnp.zeros((self.cfg.history_length, self.proprio_size)),
@@ -484,7 +486,7 @@ class NavEnv:
         no = jnp.array(False)
         metrics.update(_event_metrics(d_obs=jnp.zeros(()), fall=no, collision=no,
                                       reached=no, timeout=no, terminated=no, finite=~no,
-                                      self_collision=no, goal_directed=~no))
+                                      self_collision=no, goal_directed=~no, blocked=no))
         return metrics
 
     def step(self, params: EnvParams, state: EnvState, action: jax.Array) -> EnvState:
@@ -550,7 +552,8 @@ class NavEnv:
         metrics.update(_event_metrics(
             d_obs=q.quantities.d_obs, fall=fall, collision=collision, reached=reached,
             timeout=timeout, terminated=terminated, finite=finite,
-            self_collision=q.quantities.self_collision, goal_directed=info.goal_directed))
+            self_collision=q.quantities.self_collision, goal_directed=info.goal_directed,
+            blocked=info.blocked))
         obs = jax.tree.map(_finite_or_zero, obs)
         return EnvState(data=new_data, obs=obs, reward=reward, cost=cost,
                         done=done.astype(jnp.float32), truncated=truncated.astype(jnp.float32),
@@ -670,7 +673,7 @@ def _split_obs_key(key):
 
 
 def _event_metrics(*, d_obs, fall, collision, reached, timeout, terminated, finite,
-                   self_collision, goal_directed) -> dict[str, jax.Array]:
+                   self_collision, goal_directed, blocked) -> dict[str, jax.Array]:
     """The step's event metrics (f32 []) from its flags (bool []); ``reset``'s zeros come
     from here too, so the two always carry the same names."""
     f32 = lambda b: jnp.asarray(b).astype(jnp.float32)  # noqa: E731
@@ -679,7 +682,11 @@ def _event_metrics(*, d_obs, fall, collision, reached, timeout, terminated, fini
                 nan_reset=f32(~finite), self_collision=f32(self_collision),
                 # joystick episodes apart (their means over episode ends give the
                 # joystick share of the ends and the share that are joystick falls)
-                joystick=f32(~goal_directed), joystick_fall=f32(fall & ~goal_directed))
+                joystick=f32(~goal_directed), joystick_fall=f32(fall & ~goal_directed),
+                # goal episodes with a static obstacle on the straight line (means over
+                # ends: their share, and the share that reached the goal; the ratio is
+                # the success that avoidance earns, ~0 for a blind policy)
+                blocked=f32(blocked), blocked_success=f32(reached & ~terminated & blocked))
 
 
 def _finite_or_zero(x):

@@ -154,6 +154,26 @@ def training_layout(key, slot_kinds, cfg, difficulty) -> Layout:
                   joystick=joystick)
 
 
+BLOCK_RADIUS = 0.35  # m: the G1's collision geoms reach 0.28 m from its base axis (hands)
+
+
+def path_blocked(layout: Layout, radius: float = BLOCK_RADIUS, num_points: int = 65) -> jax.Array:
+    """Whether the straight start -> goal segment passes within ``radius`` (``D_obs`` from
+    the robot axis, feet to head) of an active *static* obstacle at t = 0 (bool []; False
+    for a joystick episode). A robot that follows the goal rule without looking collides on
+    such a layout, so the success rate of these episodes is the part of the curriculum's
+    success that obstacle avoidance earns (blind, it is ~0; the curriculum's own level
+    settles where a blind tracker succeeds in 2/3 of the goal episodes)."""
+    z0, z1 = jnp.asarray(ROBOT_AXIS_Z[0]), jnp.asarray(ROBOT_AXIS_Z[1])
+    s = jnp.linspace(0.0, 1.0, num_points)
+    start = layout.start[:2]
+    pts = start[None] + s[:, None] * (layout.goal - start)[None]
+    o = layout.obstacles
+    static = o.replace(active=o.active & (jnp.linalg.norm(o.vel, axis=-1) == 0.0))
+    d = jax.vmap(lambda p: jnp.min(geometry.segment_distance(p, z0, z1, static)[0]))(pts)
+    return (jnp.min(d) < radius) & ~jnp.asarray(layout.joystick, bool)
+
+
 JOYSTICK_TIME_S = 20.0  # the gait check: flat-ground joystick episodes of this length
 
 
