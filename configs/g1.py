@@ -2,9 +2,10 @@
 
 Variants:
   * ``p3o_cbf`` (default): normalized P3O, all costs (LDCBF, distance, joint limit,
-    self-collision), comfort rewards on -- the paper's method.
-  * ``p3o``: P3O with the distance / joint-limit / self-collision costs, no CBF cost,
-    no comfort rewards (the paper's "P3O" ablation).
+    self-collision, and ``failure``, an addition: 1 on a fall or collision, see
+    :mod:`shc.envs.rewards`), comfort rewards on -- the paper's method.
+  * ``p3o``: P3O with the distance / joint-limit / self-collision / failure costs, no
+    CBF cost, no comfort rewards (the paper's "P3O" ablation).
   * ``ppo_shaping``: plain PPO; the env folds proximity penalties into the reward
     (``env.reward_shaping``), no comfort rewards ("PPO-RewardShaping").
   * ``ppo_lag``: like ``p3o_cbf`` but PPO-Lagrangian.
@@ -33,7 +34,7 @@ from __future__ import annotations
 import ml_collections
 
 VARIANTS = ("p3o_cbf", "p3o", "ppo_shaping", "ppo_lag", "locomotion", "smoke", "toy")
-G1_COSTS = ("cbf", "distance", "joint_limit", "self_collision")
+G1_COSTS = ("cbf", "distance", "joint_limit", "self_collision", "failure")
 
 
 def _network(**kw) -> ml_collections.ConfigDict:
@@ -178,8 +179,8 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
         if variant in ("p3o_cbf", "ppo_lag", "smoke", "locomotion"):
             c.env = _g1_env(G1_COSTS, comfort=True, shaping=False)
         elif variant == "p3o":
-            c.env = _g1_env(("distance", "joint_limit", "self_collision"), comfort=False,
-                            shaping=False)
+            c.env = _g1_env(("distance", "joint_limit", "self_collision", "failure"),
+                            comfort=False, shaping=False)
         else:  # ppo_shaping: proximity folded into the reward, costs only logged
             c.env = _g1_env(G1_COSTS, comfort=False, shaping=True)
         # Initial action std exp(-0.7) = 0.5, i.e. 0.25 rad of joint-target noise at

@@ -415,6 +415,8 @@ def test_joint_limit_and_self_collision_costs():
                     self_collision=jnp.asarray(True))
     assert float(rewards.cost_joint_limit(q, SETTINGS)) == 2.0
     assert float(rewards.cost_self_collision(q, SETTINGS)) == 1.0
+    assert float(rewards.cost_failure(q, SETTINGS)) == 0.0
+    assert float(rewards.cost_failure(_quantities(terminated=jnp.asarray(True)), SETTINGS)) == 1.0
 
 
 def test_goal_command_stays_inside_the_joystick_ranges():
@@ -699,6 +701,8 @@ def test_joystick_metrics_split_the_falls_by_episode_type(g1_env, g1_fns):
     np.testing.assert_array_equal(t.metrics["joystick"], [1.0, 0.0])
     np.testing.assert_array_equal(t.metrics["joystick_fall"], [1.0, 0.0])
     np.testing.assert_array_equal(t.done, [1.0, 1.0])
+    # a fall is a failure in either kind of episode (it must not be a way out of the costs)
+    np.testing.assert_array_equal(t.metrics["cost/failure"], [1.0, 1.0])
 
 
 def test_walking_into_an_obstacle_terminates(g1_env, g1_fns):
@@ -716,6 +720,7 @@ def test_walking_into_an_obstacle_terminates(g1_env, g1_fns):
     assert float(t.truncated[0]) == 0.0
     assert float(t.metrics["collision"][1]) == 0.0
     assert float(t.metrics["cost/distance"][0]) == 1.0
+    np.testing.assert_array_equal(t.metrics["cost/failure"], [1.0, 0.0])
 
 
 def test_cbf_cost_of_a_pillar_moving_at_a_standing_robot(g1_env, g1_fns):

@@ -57,5 +57,6 @@ def test_env_reports_blocked_success(g1_env, g1_fns):
     s = s.replace(info=s.info.replace(goal=s.data.qpos[:, :2]))
     t = step(p, s, jnp.zeros((2, 29)))
     np.testing.assert_array_equal(t.metrics["success"], [1.0, 1.0])
+    np.testing.assert_array_equal(t.metrics["cost/failure"], [0.0, 0.0])  # a goal: no failure
     np.testing.assert_array_equal(t.metrics["blocked"], [1.0, 0.0])
     np.testing.assert_array_equal(t.metrics["blocked_success"], [1.0, 0.0])

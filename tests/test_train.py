@@ -1115,7 +1115,9 @@ def test_variants_hold_what_the_paper_and_readme_say():
         assert got == (algo, comfort, shaping, cvf), (v, got)
         assert c.agent.network.init_log_std == ref.agent.network.init_log_std, v
         assert "cbf" in c.env.costs if v != "p3o" else set(c.env.costs) == {
-            "distance", "joint_limit", "self_collision"}, v
+            "distance", "joint_limit", "self_collision", "failure"}, v
+        # a fall or collision must cost something in every CMDP (rewards.cost_failure)
+        assert "failure" in c.env.costs, v
     # a weight changed for a term the variant switches off is refused at launch
     from shc import train as train_lib
 

@@ -59,6 +59,14 @@ Costs (a vector; names in ``COST_NAMES``):
 * ``joint_limit``: number of actuated joints outside their model range.
 * ``self_collision``: ``1[any self-collision pair of the Menagerie scene
   overlaps]`` (capsule cores against capsule cores, see :mod:`shc.envs.geometry`).
+* ``failure`` (an addition, not in the paper): ``1`` on the step whose fall or
+  collision ends the episode. Every cost stops at a termination, so without it ending
+  the episode is the cheapest way out of the costs ahead. The second ``p3o_cbf`` chunk
+  (2026-12-22, training/README.md) traded collisions for falls: of its goal episodes'
+  ends, falls rose from 2 % to 20 % over 80 train steps and to 57 % five steps later,
+  while collisions went 98 % → 49 % → 26 % and goals 0 → 30 % → 16 %. The termination
+  reward does not hold that off: P3O weighs each cost's normalized advantages against
+  the reward's, and the reward's loss at a fall is small beside the costs it ends.
 """
 
 from __future__ import annotations
@@ -70,7 +78,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-COST_NAMES = ("cbf", "distance", "joint_limit", "self_collision")
+COST_NAMES = ("cbf", "distance", "joint_limit", "self_collision", "failure")
 
 
 @struct.dataclass
@@ -307,9 +315,16 @@ def cost_self_collision(q, p):
     return q.self_collision.astype(jnp.float32)
 
 
+def cost_failure(q, p):
+    """The episode ends here by a fall or collision (the env zeroes every cost of a
+    non-finite step, the third kind of termination)."""
+    return q.terminated.astype(jnp.float32)
+
+
 COSTS: dict[str, Callable] = dict(cbf=cost_cbf, distance=cost_distance,
                                   joint_limit=cost_joint_limit,
-                                  self_collision=cost_self_collision)
+                                  self_collision=cost_self_collision,
+                                  failure=cost_failure)
 TERMS: dict[str, Callable] = {n: globals()[n] for n in ALL_TERMS}
 
 
