@@ -311,6 +311,82 @@ def test_link_contact_force_per_geom(g1_env):
         assert np.all(np.delete(force, i, axis=0) == 0.0)
 
 
+def test_link_contact_sees_a_box_edge_between_sample_points(g1_env):
+    """A square pillar's vertical edge 1 cm past the core line of a horizontal foot
+    capsule, midway between its middle and end sample points: MuJoCo's
+    ``mj_geomDistance`` gives 3 cm of penetration, so it is a contact (three samples
+    alone saw none)."""
+    env = g1_env
+    names = [mujoco.mj_id2name(env.mj_model, mujoco.mjtObj.mjOBJ_GEOM, int(g))
+             for g in env.info.robot_geom_ids]
+    i = names.index("left_foot2_collision")
+    h, r = float(env._geom_half[i]), float(env._geom_radius[i])  # 0.0825, 0.02
+    n_geoms = len(names)
+    seg_a = np.full((n_geoms, 3), 100.0, np.float32)
+    seg_a[:, 0] += 3 * np.arange(n_geoms)  # the other geoms far apart, far from the pillar
+    seg_b = seg_a.copy()
+    seg_a[i], seg_b[i] = (-h, 0.0, 0.5), (h, 0.0, 0.5)
+    apex = np.array([h / 2, -0.01, 0.5])
+    centre = apex + [0.0, 0.1 * np.sqrt(2), 0.0]  # a 0.2 m square turned 45 degrees
+    o = obs_lib.empty()
+    o = o.replace(pos=o.pos.at[0].set(jnp.asarray(centre, jnp.float32)),
+                  size=o.size.at[0].set(jnp.array([0.1, 0.1, 1.0])),
+                  yaw=o.yaw.at[0].set(np.pi / 4), active=o.active.at[0].set(True))
+    spec = mujoco.MjSpec()
+    spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[r, 0, 0],
+                            fromto=[-h, 0, 0.5, h, 0, 0.5])
+    spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.1, 0.1, 1.0],
+                            pos=list(centre), quat=[np.cos(np.pi / 8), 0, 0, np.sin(np.pi / 8)])
+    m = spec.compile()
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    assert -mujoco.mj_geomDistance(m, d, 0, 1, 1.0, None) == pytest.approx(0.03, abs=1e-3)
+    _, hit = env._link_contacts(jnp.asarray(seg_a), jnp.asarray(seg_b), o)
+    assert bool(hit)
+    # moved 4 cm away (the edge 1 cm outside the capsule's surface): no contact
+    o = o.replace(pos=o.pos.at[0, 1].add(0.04))
+    _, hit = env._link_contacts(jnp.asarray(seg_a), jnp.asarray(seg_b), o)
+    assert not bool(hit)
+
+
+def test_segment_min_distance_against_dense_sampling():
+    """The golden-section minimum along a segment equals the minimum over 2,001 points of
+    the segment (``point_distance_normal``) for every kind, within 1 mm, on random
+    layouts and segments of any direction."""
+    def layout(key):
+        k1, k2, k3, k4 = jax.random.split(key, 4)
+        o = obs_lib.empty()
+        k = o.num_slots
+        pos = jax.random.uniform(k1, (k, 3), minval=jnp.array([-1.0, -1.0, 0.0]),
+                                 maxval=jnp.array([1.0, 1.0, 1.2]))
+        return o.replace(pos=pos, size=jax.random.uniform(k2, (k, 3), minval=0.05, maxval=0.5),
+                         yaw=jax.random.uniform(k3, (k,), minval=-3.0, maxval=3.0),
+                         active=jax.random.bernoulli(k4, 0.8, (k,)))
+
+    t = jnp.linspace(0.0, 1.0, 2001)
+
+    @jax.jit
+    def both(key):
+        k1, k2, k3 = jax.random.split(key, 3)
+        o = layout(k1)
+        a = jax.random.uniform(k2, (3,), minval=jnp.array([-1.0, -1.0, 0.0]),
+                               maxval=jnp.array([1.0, 1.0, 1.2]))
+        u = jax.random.normal(k3, (3,))
+        b = a + 0.4 * u / jnp.linalg.norm(u)
+        dense = jnp.min(geometry.point_distance_normal(a + t[:, None] * (b - a), o)[0], 0)
+        return geometry.segment_min_distance(a, b, o), dense, o.active
+
+    errs = []
+    for key in jax.random.split(jax.random.PRNGKey(3), 40):
+        got, dense, active = both(key)
+        near = np.asarray(active) & (np.asarray(dense) < 0.5)
+        errs.append(np.abs(np.asarray(got - dense))[near])
+    errs = np.concatenate(errs)
+    assert errs.size > 100 and errs.max() < 1e-3, (errs.size, errs.max())
+    assert not bool(jnp.any(geometry.segment_min_distance(
+        jnp.zeros(3), jnp.ones(3), obs_lib.empty()) < geometry.FAR))  # inactive slots
+
+
 # ------------------------------------------------------------------ rewards and costs
 _quantities = step_quantities
 

@@ -96,6 +96,52 @@ def point_distance_normal(points: jax.Array, o: obs_lib.Obstacles):
     return jax.vmap(lambda p: segment_distance(p[:2], p[2], p[2], o)[:2])(points)
 
 
+_GOLDEN = (5.0 ** 0.5 - 1.0) / 2.0
+
+
+def segment_min_distance(a: jax.Array, b: jax.Array, o: obs_lib.Obstacles,
+                         iters: int = 10) -> jax.Array:
+    """Smallest signed distance from the segment [a, b] (any direction) to every obstacle.
+
+    Args:
+      a, b: f32 [3] end points (equal for a point).
+      o: layout with K slots.
+      iters: golden-section steps.
+    Returns: f32 [K], as :func:`point_distance_normal`'s distance (``FAR`` if inactive).
+
+    Along the segment ``t -> D(a + t (b - a))`` is convex for every kind (the distance to a
+    convex core, minus a rounding radius; 0 inside boxes and cylinders), so a
+    golden-section search finds its minimum: after ``iters`` steps the bracket is
+    ``0.618^iters`` of the segment (10: 1.4 mm of a 0.165 m foot capsule), and a convex
+    function is within ``|dD/dt| <= 1`` per metre of the bracket, so the error is below
+    that length. ``iters + 4`` point distances per slot.
+    """
+    def one(slot):  # one slot's fields, without the K axis
+        single = jax.tree.map(lambda x: x[None], slot)
+
+        def f(t):
+            p = a + t * (b - a)
+            return segment_distance(p[:2], p[2], p[2], single)[0][0]
+
+        x1, x2 = 1.0 - _GOLDEN, _GOLDEN
+        init = (jnp.float32(0.0), jnp.float32(1.0), jnp.float32(x1), jnp.float32(x2),
+                f(x1), f(x2))
+
+        def body(_, c):
+            lo, hi, x1, x2, f1, f2 = c
+            left = f1 < f2  # the minimum lies in [lo, x2]
+            lo, hi = jnp.where(left, lo, x1), jnp.where(left, x2, hi)
+            new_x = jnp.where(left, hi - _GOLDEN * (hi - lo), lo + _GOLDEN * (hi - lo))
+            fn = f(new_x)
+            return (lo, hi, jnp.where(left, new_x, x2), jnp.where(left, x1, new_x),
+                    jnp.where(left, fn, f2), jnp.where(left, f1, fn))
+
+        c = jax.lax.fori_loop(0, iters, body, init)
+        return jnp.minimum(jnp.minimum(c[4], c[5]), jnp.minimum(f(0.0), f(1.0)))
+
+    return jax.vmap(one)(o)
+
+
 def half_plane_distance(p_xy, z0, z1, u, o: obs_lib.Obstacles):
     """Distance from the vertical segment (``p_xy``, z in [z0, z1]) to each obstacle's
     part in the vertical half-plane leaving it in horizontal direction ``u``.

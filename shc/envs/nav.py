@@ -411,9 +411,14 @@ class NavEnv:
     def _link_contacts(self, seg_a, seg_b, o: obs_lib.Obstacles):
         """Penetration of each robot collision geom into obstacles -> forces [L, 3], any.
 
-        A geom's force is ``link_stiffness`` times the penetration depth along the obstacle
-        normal, summed over its sample points: both ends and the middle of its core
-        segment (a sphere: its centre, once) and over the obstacles.
+        The contact flag (``collision``: it ends the episode) takes each geom's whole core
+        segment (:func:`geometry.segment_min_distance`): any geom closer to an obstacle
+        than its radius. The force, for the critics' input and ``link_collision``, is
+        ``link_stiffness`` times the penetration depth along the obstacle normal, summed
+        over its sample points: both ends and the middle of its core segment (a sphere:
+        its centre, once) and over the obstacles. An obstacle's edge between two sample
+        points is therefore a contact with zero force (up to 47 mm into a foot with the
+        three points alone, measured against ``mj_geomDistance``; tests/test_env.py).
         """
         pts = jnp.stack([seg_a, 0.5 * (seg_a + seg_b), seg_b], 1)  # [L, 3, 3]
         L = pts.shape[0]
@@ -422,7 +427,8 @@ class NavEnv:
         depth = depth * self._contact_weight.reshape(-1)[:, None]
         force = self.cfg.link_stiffness * jnp.sum(depth[..., None] * n, axis=1)  # [L*3, 3]
         force = force.reshape(L, 3, 3).sum(1)
-        return force, jnp.any(depth > 0.0)
+        d_min = jax.vmap(geometry.segment_min_distance, in_axes=(0, 0, None))(seg_a, seg_b, o)
+        return force, jnp.any(d_min < self._geom_radius[:, None])
 
     # ------------------------------------------------------------------ reset / step
     def reset(self, params: EnvParams, key: jax.Array) -> EnvState:
