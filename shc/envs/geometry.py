@@ -136,7 +136,7 @@ def segment_min_distance(a: jax.Array, b: jax.Array, o: obs_lib.Obstacles,
             return (lo, hi, jnp.where(left, new_x, x2), jnp.where(left, x1, new_x),
                     jnp.where(left, fn, f2), jnp.where(left, f1, fn))
 
-        c = jax.lax.fori_loop(0, iters, body, init)
+        c = jax.lax.fori_loop(0, iters, body, init, unroll=True)  # no loop in the compiled step
         return jnp.minimum(jnp.minimum(c[4], c[5]), jnp.minimum(f(0.0), f(1.0)))
 
     return jax.vmap(one)(o)
