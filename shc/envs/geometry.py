@@ -111,10 +111,10 @@ def segment_min_distance(a: jax.Array, b: jax.Array, o: obs_lib.Obstacles,
 
     Along the segment ``t -> D(a + t (b - a))`` is convex for every kind (the distance to a
     convex core, minus a rounding radius; 0 inside boxes and cylinders), so a
-    golden-section search finds its minimum: after ``iters`` steps the bracket is
-    ``0.618^iters`` of the segment (10: 1.4 mm of a 0.165 m foot capsule), and a convex
-    function is within ``|dD/dt| <= 1`` per metre of the bracket, so the error is below
-    that length. ``iters + 4`` point distances per slot.
+    golden-section search finds its minimum: after ``iters`` steps the bracket holding it
+    is ``0.618^iters`` of the segment (10: 1.3 mm of a 0.165 m foot capsule), and since a
+    distance changes by at most a metre per metre moved, the value returned exceeds the
+    minimum by less than that length. ``iters + 4`` point distances per slot.
     """
     def one(slot):  # one slot's fields, without the K axis
         single = jax.tree.map(lambda x: x[None], slot)

@@ -157,7 +157,8 @@ def training_layout(key, slot_kinds, cfg, difficulty) -> Layout:
 BLOCK_RADIUS = 0.35  # m: the G1's collision geoms reach 0.28 m from its base axis (hands)
 
 
-def path_blocked(layout: Layout, radius: float = BLOCK_RADIUS, num_points: int = 65) -> jax.Array:
+def path_blocked(layout: Layout, radius: float = BLOCK_RADIUS,
+                 num_points: int = 65) -> jax.Array:
     """Whether the straight start -> goal segment passes within ``radius`` (``D_obs`` from
     the robot axis, feet to head) of an active *static* obstacle at t = 0 (bool []; False
     for a joystick episode). A robot that follows the goal rule without looking collides on
