@@ -138,6 +138,35 @@ def test_warm_start_copies_matching_parameters_only(setup, tmp_path):
     assert any("train.init_from=" in x and "ignored" in x for x in lines), lines
 
 
+def test_warm_start_from_other_costs_keeps_the_cost_head_fresh(setup, tmp_path):
+    # A source trained with other costs (here the same two, in the other order, so every
+    # shape matches): its cost critic's output layer would predict the wrong costs, so it
+    # stays fresh; the layers below it are copied. Its run (per-cost Lagrange
+    # multipliers) cannot be continued.
+    cfg, env, learner = setup
+    a = learner.init(jax.random.PRNGKey(31))
+    a, _ = learner.train_step(a)
+    host = jax.device_get(a)
+    full = ckpt_lib.export_policy(str(tmp_path / "full"), host.params, host.normalizer, cfg,
+                                  learner.spec, critics=True, step=1,
+                                  run_state=ckpt_lib.run_leaves(host))
+    spec = dict(learner.spec, cost_names=list(reversed(learner.spec["cost_names"])))
+    fresh = learner.init(jax.random.PRNGKey(32))
+    b, report = ckpt_lib.warm_start(fresh, full, spec)
+    assert sorted(report["fresh"]) == [f"{ckpt_lib.COST_HEAD}['bias']",
+                                       f"{ckpt_lib.COST_HEAD}['kernel']"], report["fresh"]
+    _leaves_equal(b.params["cost_critic"]["out"], fresh.params["cost_critic"]["out"])
+    kept = {k: v for k, v in a.params["cost_critic"].items() if k != "out"}
+    assert kept
+    _leaves_equal({k: b.params["cost_critic"][k] for k in kept}, kept)
+    _leaves_equal(b.params["actor"], a.params["actor"])
+    with pytest.raises(CheckpointError, match="trained with the costs"):
+        ckpt_lib.warm_start(fresh, full, spec, continue_run=True)
+    # the same costs: everything copied, as before
+    _, report = ckpt_lib.warm_start(fresh, full, learner.spec)
+    assert report["fresh"] == []
+
+
 def test_warm_start_from_a_policy_export(setup, tmp_path):
     # The committed copy of a training run is a policy export with its critics: a run
     # warm-started from it gets every parameter and the normalizer; from an actor-only

@@ -463,9 +463,14 @@ def warm_start(state, source: str, spec: Mapping, step: int | None = None,
       leaves of one module, e.g. kernel and bias) is copied only if the source has
       every one of its leaves with the same path, shape and dtype],
       "continued": [paths of the run leaves taken over; empty unless continue_run]}.
+    A source trained with other costs (its spec's ``cost_names``, names or order) keeps
+    the cost critic's output layer fresh even where its shape matches (4 costs of
+    another meaning are not this run's 4 costs); the layers below it are copied.
+
     Raises CheckpointError if the observation specs differ, or if no parameter matches;
-    with ``continue_run``, if the source holds no run state or one of its run leaves
-    is missing or differs in shape or dtype (e.g. another ``num_envs``).
+    with ``continue_run``, if the source holds no run state, was trained with other
+    costs (its Lagrange multipliers are per cost), or one of its run leaves is missing
+    or differs in shape or dtype (e.g. another ``num_envs``).
     """
     if is_export(source):
         meta, saved = _export_leaves(source, state)
@@ -485,6 +490,14 @@ def warm_start(state, source: str, spec: Mapping, step: int | None = None,
     b = json.loads(json.dumps(spec)).get("observation_spec")
     if a != b:
         raise CheckpointError(f"{where}: its observation spec {a} differs from this run's {b}")
+    src_costs = meta.get("spec", {}).get("cost_names")
+    run_costs = list(spec.get("cost_names", ()))
+    other_costs = src_costs is not None and list(src_costs) != run_costs
+    if continue_run and other_costs:
+        raise CheckpointError(
+            f"{where}: cannot continue its run: it was trained with the costs {src_costs}, "
+            f"this run has {run_costs}; warm-start it as a new stage instead "
+            "(train.init_continue=False)")
     flat, treedef = jax.tree_util.tree_flatten_with_path(state)
     keys = [jax.tree_util.keystr(p) for p, _ in flat]
 
@@ -499,7 +512,8 @@ def warm_start(state, source: str, spec: Mapping, step: int | None = None,
     ok = {}
     for (path, x), key in zip(flat, keys):
         m = module(path)
-        ok[m] = ok.get(m, True) and matches(key, x)
+        ok[m] = ok.get(m, True) and matches(key, x) and not (
+            other_costs and m == COST_HEAD)
     if continue_run and not any(_is_run_leaf(k) for k in saved):
         raise CheckpointError(
             f"{where} holds no run state to continue (a policy export holds it only when "
@@ -533,6 +547,9 @@ def warm_start(state, source: str, spec: Mapping, step: int | None = None,
     report = {"source": directory, "step": int(meta.get("step", -1)), "copied": copied,
               "fresh": fresh, "continued": continued}
     return jax.tree_util.tree_unflatten(treedef, out), report
+
+
+COST_HEAD = ".params['cost_critic']['out']"  # the layer with one output per cost
 
 
 def _export_leaves(path: str, state) -> tuple[dict, dict]:
