@@ -349,6 +349,91 @@ def test_link_contact_sees_a_box_edge_between_sample_points(g1_env):
     assert not bool(hit)
 
 
+def test_foot_box_core_against_mujoco_box_distance(g1_env):
+    """The foot box (half sizes 0.09 x 0.03 x 0.008) as its core capsule, against MuJoCo's
+    box-box ``mj_geomDistance`` to tall pillars of any size, yaw and direction whose gap
+    to the box is -1 to 3 cm: never nearer than the box (no contact the box does not
+    have), and at most 12.4 mm farther (the footprint's rounded corners). The 2 cm capsule
+    it was reached 2 cm past the toe and heel and missed 1 cm of each side."""
+    env = g1_env
+    names = [mujoco.mj_id2name(env.mj_model, mujoco.mjtObj.mjOBJ_GEOM, int(g))
+             for g in env.info.robot_geom_ids]
+    i = names.index("left_foot_box_collision")
+    box = env.mj_model.geom_size[env.info.robot_geom_ids[i]]
+    h, r = float(env._geom_half[i]), float(env._geom_radius[i])
+    assert (h, r) == pytest.approx((box[0] - box[1], box[1]))
+    a, b = jnp.array([-h, 0.0, 0.0]), jnp.array([h, 0.0, 0.0])
+    dist = jax.jit(lambda o: geometry.segment_min_distance(a, b, o)[0] - r)
+    rng = np.random.default_rng(4)
+    errs = []
+    for _ in range(60):
+        yaw, ang = rng.uniform(0, np.pi), rng.uniform(0, 2 * np.pi)
+        size = np.array([*rng.uniform(0.05, 0.3, 2), 1.0])
+        spec = mujoco.MjSpec()
+        spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=list(box))
+        spec.worldbody.add_body(mocap=True).add_geom(type=mujoco.mjtGeom.mjGEOM_BOX,
+                                                     size=list(size))
+        m = spec.compile()
+        d = mujoco.MjData(m)
+        d.mocap_quat[0] = [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
+
+        def gap(t):
+            d.mocap_pos[0] = t * np.array([np.cos(ang), np.sin(ang), 0.0])
+            mujoco.mj_forward(m, d)
+            return mujoco.mj_geomDistance(m, d, 0, 1, 1.0, None)
+
+        target, lo, hi = rng.uniform(-0.01, 0.03), 0.0, 2.0
+        for _ in range(30):  # the centre distance at which the gap is the target
+            lo, hi = ((lo + hi) / 2, hi) if gap((lo + hi) / 2) < target else (lo, (lo + hi) / 2)
+        true = gap(hi)
+        o = obs_lib.empty()
+        o = o.replace(pos=o.pos.at[0].set(jnp.asarray(d.mocap_pos[0], jnp.float32)),
+                      size=o.size.at[0].set(jnp.asarray(size, jnp.float32)),
+                      yaw=o.yaw.at[0].set(yaw), active=o.active.at[0].set(True))
+        errs.append(float(dist(o)) - true)
+    errs = np.array(errs)
+    assert errs.min() > -1.5e-3, errs.min()  # the golden-section bound: 1.3 mm
+    assert errs.max() < 0.0124 + 1.5e-3, errs.max()
+    assert np.mean(np.abs(errs)) < 0.008
+
+
+def test_self_collision_pairs_against_mujoco(g1_env):
+    """Each self-collision pair's distance from the core segments, against MuJoCo's
+    ``mj_geomDistance`` of the real geoms on random leg and arm poses: exact for capsule
+    and sphere pairs, and within the foot box's bounds (13.2 mm short at a corner of its
+    top or sole, 22 mm past them, per foot box of the pair)."""
+    env = g1_env
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    ids = np.asarray(env.info.robot_geom_ids)
+    pairs = np.asarray(env._self_pairs)
+    radius = np.asarray(env._geom_radius)
+    is_box = m.geom_type[ids] == mujoco.mjtGeom.mjGEOM_BOX
+    seg_fn = jax.jit(lambda xpos, xmat: geometry.geom_segments(
+        xpos, xmat, env._geom_axis, env._geom_half))
+    dist_fn = jax.jit(jax.vmap(geometry.segment_segment_distance))
+    rng = np.random.default_rng(5)
+    lo, hi = env.info.joint_lower, env.info.joint_upper
+    errs = {0: [], 1: [], 2: []}  # pairs with 0, 1 or 2 foot boxes
+    for _ in range(150):
+        d.qpos[:] = env.info.default_qpos
+        d.qpos[7:] = rng.uniform(lo, hi)
+        mujoco.mj_kinematics(m, d)
+        a, b = seg_fn(jnp.asarray(d.geom_xpos[ids]),
+                      jnp.asarray(d.geom_xmat[ids].reshape(-1, 3, 3)))
+        i, j = pairs[:, 0], pairs[:, 1]
+        got = np.asarray(dist_fn(a[i], b[i], a[j], b[j])) - radius[i] - radius[j]
+        for k, (gi, gj) in enumerate(zip(ids[i], ids[j])):
+            true = mujoco.mj_geomDistance(m, d, int(gi), int(gj), 0.5, None)
+            if true < 0.3:  # the bounds hold at any distance (the shapes' Hausdorff bound)
+                errs[int(is_box[i[k]]) + int(is_box[j[k]])].append(got[k] - true)
+    errs = {n: np.array(e) for n, e in errs.items()}
+    assert errs[0].size > 50 and errs[1].size > 20 and errs[2].size > 10, errs
+    assert np.abs(errs[0]).max() < 1e-3, np.abs(errs[0]).max()
+    for n in (1, 2):  # each box adds its own bounds
+        assert errs[n].min() > -0.0221 * n and errs[n].max() < 0.0133 * n, (n, errs[n])
+
+
 def test_segment_min_distance_against_dense_sampling():
     """The golden-section minimum along a segment equals the minimum over 2,001 points of
     the segment (``point_distance_normal``) for every kind, within 1 mm, on random

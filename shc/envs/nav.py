@@ -220,11 +220,19 @@ class NavEnv:
         size = m.geom_size[inf.robot_geom_ids]
         is_box = gt == mujoco.mjtGeom.mjGEOM_BOX
         is_cap = gt == mujoco.mjtGeom.mjGEOM_CAPSULE
-        # Core segments: capsules along z; foot boxes as capsules along x (radius 0.02).
+        # Core segments: capsules along z; a box (the G1's foot boxes, half sizes 0.09 x
+        # 0.03 x 0.008) as the capsule along its long x axis with its half width as radius,
+        # which has the box's footprint up to its corners: it never reaches past the box
+        # horizontally and misses at most 12.4 mm at a corner (mj_geomDistance, tests/
+        # test_env.py), and reaches 22 mm past its thin faces (above the sole and below).
+        if np.any(is_box & ~((size[:, 0] >= size[:, 1]) & (size[:, 1] >= size[:, 2]))):
+            raise ValueError("robot box geoms must be longest along x and thinnest along z "
+                             f"(half sizes {size[is_box].tolist()})")
         self._geom_axis = jnp.asarray(np.where(is_box, 0, 2), jnp.int32)
-        self._geom_half = jnp.asarray(np.where(is_box, size[:, 0], np.where(is_cap, size[:, 1], 0.0)),
-                                      jnp.float32)
-        self._geom_radius = jnp.asarray(np.where(is_box, 0.02, size[:, 0]), jnp.float32)
+        self._geom_half = jnp.asarray(
+            np.where(is_box, size[:, 0] - size[:, 1], np.where(is_cap, size[:, 1], 0.0)),
+            jnp.float32)
+        self._geom_radius = jnp.asarray(np.where(is_box, size[:, 1], size[:, 0]), jnp.float32)
         # Contact sample points per geom (ends and middle of its core segment); a sphere's
         # three coincide, so it counts its one point once.
         self._contact_weight = jnp.asarray(
