@@ -13,7 +13,8 @@ Variants:
     0), half of them joystick episodes: the shared first stage of a staged training;
     the methods' runs then start from it with
     ``--config.train.init_from=runs/locomotion`` (same network; a head whose shape
-    differs, e.g. ``p3o``'s 3-cost critic, starts fresh).
+    differs, and the cost critic's output layer of a source with other cost names,
+    e.g. ``p3o``'s 4 costs against ``locomotion``'s, start fresh).
   * ``smoke``: ``p3o_cbf`` with a tiny network, 4 envs and a short unroll; runs the
     real G1 env for a few steps on a CPU in a couple of minutes.
   * ``toy``: P3O on the point-mass CMDP of ``shc.envs.toy`` (no MuJoCo needed).
