@@ -301,6 +301,20 @@ def test_training_layout_api_unchanged():
     assert not bool(o.active.any())  # difficulty 0: no obstacles
 
 
+def test_training_layouts_clear_start_and_goal_by_d_obs():
+    """No active obstacle within ``clear_radius`` of D_obs (from the robot's axis, as
+    the evaluation scenarios measure it) of the start or the goal, over 512 layouts at
+    difficulty 1 (from the obstacle centres, a 1 m wall put the start 0.5 m from its
+    face)."""
+    cfg = scenarios.default_training_config()
+    keys = jax.random.split(jax.random.PRNGKey(12), 512)
+    batch = jax.jit(jax.vmap(lambda k: scenarios.training_layout(
+        k, obs_lib.DEFAULT_SLOTS, cfg, 1.0)))(keys)
+    ds, dg = (float(x) for x in _start_goal_clear(batch))
+    assert ds > cfg.clear_radius and dg > cfg.clear_radius, (ds, dg)
+    assert float(batch.obstacles.active.sum(1).mean()) > 2  # the layouts are not emptied
+
+
 def test_training_obstacle_draws_are_independent():
     """Every drawn quantity has a key of its own: a sphere's radius does not fix its
     height, a capsule's radius its length, a pillar's radius its height, a box's size

@@ -48,7 +48,11 @@ def default_training_config() -> ml_collections.ConfigDict:
     c.goal_distance = (4.0, 7.0)
     c.fill_prob = 0.6  # probability a slot is used at difficulty 1
     c.lateral_std = 0.7
-    c.clear_radius = 1.2  # no obstacle within this distance of the start or the goal
+    # No obstacle within this D_obs of the start or the goal at t = 0: the evaluation
+    # scenarios' START_CLEAR. Until the twenty-fourth session 1.2 m from the obstacles'
+    # centres, which left 2.6 % of the level-1 obstacle episodes starting inside the
+    # distance cost (D_obs < 0.8 m), 46 % inside 1.2 m (8.0 obstacles on average; now 7.6).
+    c.clear_radius = 1.0
     c.human_speed = (0.4, 1.2)
     c.dynamic_prob = 0.6
     c.suspended_prob = 0.25
@@ -133,10 +137,14 @@ def random_obstacles(key, slot_kinds, start_xy, goal_xy, cfg, difficulty):
                                    float(cfg.lane_half_width))
         pos = jnp.where(moving[:, None], pos, cleared.pos)
         active = jnp.where(moving, active, cleared.active)
-    d_start = jnp.linalg.norm(pos[:, :2] - start_xy[None], axis=-1)
-    d_goal = jnp.linalg.norm(pos[:, :2] - goal_xy[None], axis=-1)
-    active = active & (d_start > cfg.clear_radius) & (d_goal > cfg.clear_radius)
-    return o.replace(pos=pos, yaw=yaw, size=size, vel=vel, active=active, human=is_cap)
+    o = o.replace(pos=pos, yaw=yaw, size=size, vel=vel, active=active, human=is_cap)
+    # D_obs from the robot's axis at the start and the goal, as the evaluation scenarios
+    # clear them (_finish), not the distance to an obstacle's centre: a 1 m wall centred
+    # 1.2 m away used to put a start 0.5 m from its face, inside the distance cost.
+    z0, z1 = jnp.asarray(ROBOT_AXIS_Z[0]), jnp.asarray(ROBOT_AXIS_Z[1])
+    d_start = geometry.segment_distance(start_xy, z0, z1, o)[0]
+    d_goal = geometry.segment_distance(goal_xy, z0, z1, o)[0]
+    return o.replace(active=active & (d_start > cfg.clear_radius) & (d_goal > cfg.clear_radius))
 
 
 def training_layout(key, slot_kinds, cfg, difficulty) -> Layout:
@@ -204,7 +212,7 @@ def joystick_keys(seed: int, num_trials: int) -> jax.Array:
 # second, ...), a static numpy array, so shapes never depend on the key.
 
 ROBOT_AXIS_Z = (0.0, 1.3)  # the env's default robot axis (feet to head) for D_obs
-START_CLEAR = 1.0  # no obstacle footprint within this distance of start or goal at t = 0
+START_CLEAR = 1.0  # no obstacle within this D_obs (robot axis) of start or goal at t = 0
 NOMINAL_ROBOT_SPEED = 0.8  # evaluation goal speed; crossing agents are timed with it
 
 SCENARIO_TITLES = {
