@@ -43,13 +43,24 @@ def test_env_point_cloud_matches_mj_multiray(lidar_env):
     s = reset(p, jax.random.PRNGKey(0), layout)
     start = int(s.info.lidar_index) - 512  # the window the first scan fired (random phase)
     pts, mask = np.asarray(s.obs["lidar"]), np.asarray(s.obs["lidar_mask"])
-    # The same scene in C MuJoCo.
-    m = env.mj_model
+    # The same scene in C MuJoCo, with the obstacle sizes set on its spec before compiling:
+    # MuJoCo's ray functions cull geoms by bounding volumes computed at compile time, so
+    # writing model.geom_size afterwards lets rays pass through the part of a box outside
+    # its compiled size (a lone enlarged box is missed so by mj_ray on mujoco 4.0.1 and
+    # 4.2.0; here, writing geom_size passed on 4.0.1 and missed 80 of 512 rays on 4.2.0).
+    # The spec rebuild also leaves the session's env.mj_model untouched.
+    from shc.envs import robot
+    cfg = env.cfg
+    spec = robot.build_spec(strip_meshes=cfg.strip_meshes, contacts=cfg.contacts,
+                            slot_kinds=env.slot_kinds, timestep=cfg.sim_dt)
+    for i, size in enumerate(np.asarray(o.size)):
+        spec.geom(f"obstacle_{i}_geom").size = [float(v) for v in size]
+    m = spec.compile()
+    assert m.nq == env.mj_model.nq and m.ngeom == env.mj_model.ngeom
     d = mujoco.MjData(m)
     d.qpos[:] = np.asarray(s.data.qpos)
     d.mocap_pos[:] = np.asarray(obs_lib.parked_pos(o))
     d.mocap_quat[:] = np.asarray(obs_lib.yaw_quat(o.yaw))
-    m.geom_size[env.info.obstacle_geom_ids] = np.asarray(o.size)
     mujoco.mj_forward(m, d)
     site = env.info.lidar_site_id
     origin, rot = d.site_xpos[site].copy(), d.site_xmat[site].reshape(3, 3)
