@@ -366,6 +366,27 @@ def test_curriculum_success_rate_is_an_ema():
     np.testing.assert_array_equal(np.asarray(st.episodes), [3, 2, 1])
 
 
+def test_curriculum_logged_success_rate_is_bias_corrected():
+    """Reference by hand, ema = 0.05: env 0 succeeds twice (EMA 0.0975, weight
+    1 - 0.95^2 = 0.0975: rate 1), env 1 fails once (0), env 2 never ends (left out):
+    mean 0.5. Always succeeding, the corrected rate is 1 after any number of episodes
+    (the plain EMA read 0.05, 0.0975, ...); no finished episode: 0."""
+    cfg = _cur_cfg(ema=0.05)
+    st = curriculum.init(3, cfg)
+    assert float(curriculum.success_rate(st, 0.05)) == 0.0
+    st = curriculum.update(st, jnp.array([1.0, 1.0, 0.0]), jnp.array([1.0, 0.0, 0.0]),
+                           jnp.array([0.0, 1.0, 0.0]), cfg)
+    st = curriculum.update(st, jnp.array([1.0, 0.0, 0.0]), jnp.ones(3), jnp.zeros(3), cfg)
+    assert float(curriculum.success_rate(st, 0.05)) == pytest.approx(0.5, rel=1e-5)
+    assert float(curriculum.summary(st, 0.05)["curriculum/success_rate"]) == pytest.approx(
+        0.5, rel=1e-5)
+    st = curriculum.init(2, cfg)
+    for _ in range(7):
+        st = curriculum.update(st, jnp.ones(2), jnp.ones(2), jnp.zeros(2), cfg)
+        assert float(curriculum.success_rate(st, 0.05)) == pytest.approx(1.0, rel=1e-5)
+    assert float(jnp.mean(st.success_rate)) == pytest.approx(1 - 0.95 ** 7, rel=1e-5)
+
+
 def test_curriculum_level_steps_per_outcome():
     """Reference: level + step_up (success), - step_down (failure), + step_timeout = 0.02
     (any other end), unchanged without an end, clipped to [min_level, max_level]."""

@@ -127,9 +127,23 @@ def params_axes(env_params):
     return axes.replace(difficulty=0)
 
 
-def summary(state: CurriculumState) -> dict:
-    """Scalars for logging: mean / min / max level, mean success-rate statistic."""
+def success_rate(state: CurriculumState, ema: float) -> jax.Array:
+    """Mean over the envs that finished an episode of their bias-corrected success EMA,
+    f32 []: ``success_rate / (1 - (1 - ema)^episodes)`` (the EMA starts at 0, so after n
+    episodes it holds only ``1 - (1 - ema)^n`` of the weight: 0.30 after 7 episodes at
+    ema 0.05, about what a 450 s chunk of 4,096 envs gives each env). 0 if none finished."""
+    n = state.episodes.astype(jnp.float32)
+    weight = 1.0 - (1.0 - float(ema)) ** n
+    done = state.episodes > 0
+    rate = jnp.where(done, state.success_rate / jnp.where(done, weight, 1.0), 0.0)
+    return jnp.sum(rate) / jnp.maximum(jnp.sum(done), 1)
+
+
+def summary(state: CurriculumState, ema: float) -> dict:
+    """Scalars for logging: mean / min / max level, and :func:`success_rate` (until the
+    twenty-fourth session the plain mean of the uncorrected EMAs, which read about a
+    third of the rate in a chunk of a few episodes per env)."""
     return {"curriculum/level_mean": jnp.mean(state.level),
             "curriculum/level_min": jnp.min(state.level),
             "curriculum/level_max": jnp.max(state.level),
-            "curriculum/success_rate": jnp.mean(state.success_rate)}
+            "curriculum/success_rate": success_rate(state, ema)}

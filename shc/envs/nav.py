@@ -338,7 +338,7 @@ class NavEnv:
         return cur
 
     def curriculum_metrics(self, cur):
-        return curriculum_lib.summary(cur)
+        return curriculum_lib.summary(cur, float(self.cfg.curriculum.ema))
 
     # ------------------------------------------------------------------ diagnostics
     def recast_lidar(self, params: EnvParams, prev: EnvState, state: EnvState,
