@@ -130,8 +130,8 @@ def params_axes(env_params):
 def success_rate(state: CurriculumState, ema: float) -> jax.Array:
     """Mean over the envs that finished an episode of their bias-corrected success EMA,
     f32 []: ``success_rate / (1 - (1 - ema)^episodes)`` (the EMA starts at 0, so after n
-    episodes it holds only ``1 - (1 - ema)^n`` of the weight: 0.30 after 7 episodes at
-    ema 0.05, about what a 450 s chunk of 4,096 envs gives each env). 0 if none finished."""
+    episodes it holds only ``1 - (1 - ema)^n`` of the weight: 0.35 after the ~8.5
+    episodes per env of ``p3o_cbf`` chunk 1, at ema 0.05). 0 if none finished."""
     n = state.episodes.astype(jnp.float32)
     weight = 1.0 - (1.0 - float(ema)) ** n
     done = state.episodes > 0
@@ -141,8 +141,8 @@ def success_rate(state: CurriculumState, ema: float) -> jax.Array:
 
 def summary(state: CurriculumState, ema: float) -> dict:
     """Scalars for logging: mean / min / max level, and :func:`success_rate` (until the
-    twenty-fourth session the plain mean of the uncorrected EMAs, which read about a
-    third of the rate in a chunk of a few episodes per env)."""
+    twenty-fourth session the plain mean of the uncorrected EMAs, 0.35-0.46 of the rate
+    in the ``p3o_cbf`` chunks)."""
     return {"curriculum/level_mean": jnp.mean(state.level),
             "curriculum/level_min": jnp.min(state.level),
             "curriculum/level_max": jnp.max(state.level),
