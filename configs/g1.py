@@ -87,6 +87,10 @@ def _agent(cost_names, **kw) -> ml_collections.ConfigDict:
     a.value_coef = 1.0
     a.cost_value_coef = 1.0
     a.value_clip = 0.2            # 0 disables value clipping
+    a.cost_value_clip = 0.2       # the cost critics' (raw cost units: a return near an
+                                  # obstacle reaches ~1 / (1 - cost_gamma), and the clip
+                                  # moves a prediction at most this much per train step;
+                                  # watch critic/cost_value_ev/<cost>)
     a.max_grad_norm = 1.0
     a.num_epochs = 5
     a.num_minibatches = 4

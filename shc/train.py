@@ -122,7 +122,8 @@ CHUNK_METRICS = ("rollout/reward", "episode/return", "episode/length", "episode_
                  "episode_end/collision", "episode_end/fall", "episode_end/joystick",
                  "episode_end/joystick_fall", "episode_end/blocked",
                  "episode_end/blocked_success", "curriculum/level_mean",
-                 "curriculum/success_rate", "train/action_std", "train/learning_rate")
+                 "curriculum/success_rate", "train/action_std", "train/learning_rate",
+                 "critic/value_ev")
 
 
 def commit_id(cwd: str | None = None) -> str:
@@ -504,7 +505,9 @@ def train(cfg, workdir: str, log: Callable[[str], None] = print):
                "stopped_by_signal": stopped_by_signal, "killed": killed,
                "init_from": init_from, "init_continue": bool(init_from) and init_continue,
                "init_std_floor": std_floor if init_from else 0.0}
-        for k in CHUNK_METRICS + tuple(f"rollout/cost/{n}" for n in learner.cost_names):
+        per_cost = tuple(f"{k}/{n}" for n in learner.cost_names
+                         for k in ("rollout/cost", "critic/cost_value_ev"))
+        for k in CHUNK_METRICS + per_cost:
             v = last_m.get(k)
             rec[k] = round(v, 5) if v is not None and math.isfinite(v) else None
         return rec

@@ -242,6 +242,23 @@ def test_value_loss_clipping_and_cost_axis():
         0.5 * (1 + 9) / 2 + 0.5 * (4 + 36) / 2)
 
 
+def test_explained_variance_by_hand():
+    # target [1, 2, 3, 4] (var 1.25); pred [1, 2, 3, 3]: residual [0, 0, 0, 1] with mean
+    # 0.25, var 0.1875 -> EV 1 - 0.1875 / 1.25 = 0.85. A perfect critic: 1; the mean: 0.
+    t = jnp.array([1.0, 2.0, 3.0, 4.0])
+    assert float(losses.explained_variance(jnp.array([1.0, 2, 3, 3]), t)) == pytest.approx(0.85)
+    assert float(losses.explained_variance(t, t)) == pytest.approx(1.0)
+    assert float(losses.explained_variance(jnp.full(4, 2.5), t)) == pytest.approx(0.0)
+    # weights drop the last sample: target [1, 2, 3] (var 2/3), pred exact there -> 1
+    w = jnp.array([1.0, 1.0, 1.0, 0.0])
+    assert float(losses.explained_variance(jnp.array([1.0, 2, 3, 9]), t, w)) == pytest.approx(1.0)
+    # per cost: column 0 as above, column 1 constant target -> 0 (no variance to explain)
+    pc = jnp.stack([jnp.array([1.0, 2, 3, 3]), jnp.zeros(4)], -1)
+    tc = jnp.stack([t, jnp.ones(4)], -1)
+    np.testing.assert_allclose(losses.explained_variance(pc, tc, cost_axis=True), [0.85, 0.0],
+                               rtol=1e-6)
+
+
 # --------------------------------------------------------------------------------------
 # networks
 

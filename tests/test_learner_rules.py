@@ -350,6 +350,53 @@ def _cur_cfg(**kw):
     return c
 
 
+def test_critic_explained_variance_metrics(toy):
+    """``critic/value_ev`` and ``critic/cost_value_ev/<cost>``: the rollout's critic
+    values against its GAE returns (numpy loop), weighted as the losses (time-outs out),
+    EV = 1 - Var(R - V) / Var(R); and the weighted mean returns."""
+    a, tr = toy.cfg.agent, toy.traj
+    w = 1.0 - tr["truncated"]
+    _, ret_r = _np_gae_drop(tr["reward"], tr["value"], tr["next_value"], tr["done"],
+                            tr["truncated"], a.gamma, a.gae_lambda)
+    _, ret_c = _np_gae_drop(tr["cost"], tr["cost_value"], tr["next_cost_value"], tr["done"],
+                            tr["truncated"], a.cost_gamma, a.cost_gae_lambda)
+
+    def wvar(x):
+        ww = w.reshape(w.shape + (1,) * (x.ndim - 2))
+        mu = np.sum(x * ww, (0, 1)) / w.sum()
+        return np.sum((x - mu) ** 2 * ww, (0, 1)) / w.sum()
+
+    _, m = toy.update(toy.state())
+    np.testing.assert_allclose(m["critic/value_ev"],
+                               1 - wvar(ret_r - tr["value"]) / wvar(ret_r), rtol=1e-4,
+                               atol=1e-5)
+    np.testing.assert_allclose(m["critic/return_mean"], np.sum(ret_r * w) / w.sum(), rtol=1e-5)
+    ev_c = 1 - wvar(ret_c - tr["cost_value"]) / wvar(ret_c)
+    for j, name in enumerate(toy.learner.cost_names):
+        np.testing.assert_allclose(m[f"critic/cost_value_ev/{name}"], ev_c[j], rtol=1e-4,
+                                   atol=1e-5)
+        np.testing.assert_allclose(m[f"critic/cost_return_mean/{name}"],
+                                   np.sum(ret_c[..., j] * w) / w.sum(), rtol=1e-5, atol=1e-6)
+
+
+def test_cost_value_clip_acts_on_the_cost_critics_only():
+    """Two epochs (the second sees moved critics): a cost clip of 1e-6 against none
+    changes ``loss/cost_value`` and leaves ``loss/value`` (its own clip, 0.2) as it is."""
+    out = {}
+    for clip in (0.0, 1e-6):
+        cfg = _toy_cfg(0.0)
+        with cfg.unlocked():
+            cfg.agent.num_epochs = 2
+            cfg.agent.value_clip = 0.2
+            cfg.agent.cost_value_clip = clip
+        learner = learner_lib.make_learner(ToyEnv(cfg.env), cfg)
+        _, m = learner.train_step(learner.init(jax.random.PRNGKey(0)))
+        out[clip] = jax.device_get(m)
+    assert float(out[0.0]["loss/value"]) == pytest.approx(float(out[1e-6]["loss/value"]),
+                                                          rel=1e-6)
+    assert float(out[1e-6]["loss/cost_value"]) > float(out[0.0]["loss/cost_value"]) * (1 + 1e-4)
+
+
 def test_curriculum_success_rate_is_an_ema():
     """Reference: r <- (1 - ema) r + ema * success by hand, ema = 0.05: 0.05 after one
     success, 0.0975 after two, 0.092625 after a failure; envs without an end keep r."""
@@ -415,3 +462,4 @@ def test_unknown_lr_schedule_is_refused():
     with pytest.raises(ValueError, match=r"agent.lr_schedule='kl_adaptive'; expected one of "
                                          r"\('constant', 'adaptive'\)"):
         learner_lib.make_learner(ToyEnv(cfg.env), cfg)
+

@@ -962,6 +962,8 @@ def test_cli_runs_checkpoints_and_resumes(tmp_path):
     for c in chunks:
         assert c["variant"] == "toy" and c["wall_s"] > 0 and "rollout/reward" in c
         assert "rollout/cost/hazard" in c and "curriculum/level_mean" in c
+        assert all(c[f"critic/{k}"] is not None and -50 < c[f"critic/{k}"] <= 1
+                   for k in ("value_ev", "cost_value_ev/hazard", "cost_value_ev/wall"))
         assert c["killed"] is False
     policy, params, carry = load_policy(wd)
     assert callable(policy) and "gru" in carry

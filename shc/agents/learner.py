@@ -312,6 +312,9 @@ def make_learner(env, cfg, mesh=None) -> Learner:
     lam_c = float(_cfg_get(a, "cost_gae_lambda", lam))
     clip_eps = float(a.clip_eps)
     value_clip = float(_cfg_get(a, "value_clip", 0.0))
+    # The cost critics' own clip (their returns are in raw cost units; default: as the
+    # reward critic's, for configs saved without the key)
+    cost_value_clip = float(_cfg_get(a, "cost_value_clip", value_clip))
     ent_coef = float(a.entropy_coef)
     vf_coef = float(_cfg_get(a, "value_coef", 1.0))
     cvf_coef = float(_cfg_get(a, "cost_value_coef", 1.0))
@@ -469,8 +472,8 @@ def make_learner(env, cfg, mesh=None) -> Learner:
                 adv = losses.lagrangian_advantage(adv, mb["adv_c"], lagrange)
             pi_loss, pa = losses.ppo_policy_loss(logp, mb["logp"], adv, clip_eps, w)
         v_loss = losses.value_loss(out["value"], mb["value"], mb["ret_r"], value_clip, w)
-        c_loss = losses.value_loss(out["cost_value"], mb["cost_value"], mb["ret_c"], value_clip,
-                                   w, cost_axis=True)
+        c_loss = losses.value_loss(out["cost_value"], mb["cost_value"], mb["ret_c"],
+                                   cost_value_clip, w, cost_axis=True)
         entropy = nets_lib.gaussian_entropy(out["log_std"])
         total = pi_loss + vf_coef * v_loss + cvf_coef * c_loss - ent_coef * entropy
         aux.update({"loss/policy": pi_loss, "loss/value": v_loss, "loss/cost_value": c_loss,
@@ -609,6 +612,11 @@ def make_learner(env, cfg, mesh=None) -> Learner:
         metrics["rollout/reward"] = jnp.mean(traj["reward"])
         metrics["rollout/value"] = jnp.mean(traj["value"])
         metrics["rollout/adv_std"] = sigma_r
+        # The critics before this step's update, against the step's GAE returns
+        metrics["critic/value_ev"] = losses.explained_variance(traj["value"], ret_r, weight)
+        metrics["critic/return_mean"] = losses.wmean(ret_r, weight)
+        cost_ev = losses.explained_variance(traj["cost_value"], ret_c, weight, cost_axis=True)
+        cost_ret = losses.wmean(ret_c, weight, axis=(0, 1))
         n_ep = jnp.sum(done)
         metrics["episode/count"] = n_ep
         nan = jnp.float32(jnp.nan)
@@ -627,6 +635,8 @@ def make_learner(env, cfg, mesh=None) -> Learner:
             metrics[f"constraint/violation/{name}"] = violation[j]
             metrics[f"constraint/cost_adv_mean/{name}"] = mu_c[j]
             metrics[f"constraint/cost_adv_std/{name}"] = sigma_c[j]
+            metrics[f"critic/cost_value_ev/{name}"] = cost_ev[j]
+            metrics[f"critic/cost_return_mean/{name}"] = cost_ret[j]
             if algo == "p3o":
                 metrics[f"p3o/penalty/{name}"] = jnp.mean(aux["penalty"][..., j])
                 metrics[f"p3o/viol_term/{name}"] = jnp.mean(aux["viol"][..., j])

@@ -114,6 +114,27 @@ def normalize_advantages(adv: jax.Array, weights: jax.Array | None = None,
     return (adv - mu) / (sigma + eps), mu, sigma
 
 
+def explained_variance(pred: jax.Array, target: jax.Array, weights: jax.Array | None = None,
+                       cost_axis: bool = False) -> jax.Array:
+    """``1 - Var(target - pred) / Var(target)`` over the batch (per cost when
+    ``cost_axis``): 1 for a critic that predicts its returns, 0 for one that predicts
+    their mean, negative for worse. A target without variance gives 0.
+
+    Shapes: pred, target [*n] or, with ``cost_axis``, [*n, m]; weights [*n] or None.
+    Returns f32 [] or [m].
+    """
+    if weights is None:
+        weights = jnp.ones(target.shape[: target.ndim - int(cost_axis)], target.dtype)
+    axes = tuple(range(weights.ndim))
+
+    def var(x):
+        mu = wmean(x, weights, axis=axes)
+        return wmean((x - mu) ** 2, weights, axis=axes)
+
+    v_t = var(target)
+    return jnp.where(v_t > 1e-12, 1.0 - var(target - pred) / jnp.maximum(v_t, 1e-12), 0.0)
+
+
 def mask_absent_costs(costs: jax.Array, adv_c: jax.Array, mu_c: jax.Array):
     """Zero the normalized advantages (and their mean) of costs that never occur.
 
