@@ -47,7 +47,7 @@ def test_env_point_cloud_matches_mj_multiray(lidar_env):
     # MuJoCo's ray functions cull geoms by bounding volumes computed at compile time, so
     # writing model.geom_size afterwards lets rays pass through the part of a box outside
     # its compiled size (a lone enlarged box is missed so by mj_ray on mujoco 4.0.1 and
-    # 4.2.0; here, writing geom_size passed on 4.0.1 and missed 80 of 512 rays on 4.2.0).
+    # 4.2.0; here, writing geom_size passed on 4.1.0 and missed 80 of 512 rays on 4.2.0).
     # The spec rebuild also leaves the session's env.mj_model untouched.
     from shc.envs import robot
     cfg = env.cfg
