@@ -373,7 +373,10 @@ def test_curriculum_rises_with_success_and_falls_with_failure():
         s1 = upd(s1, jnp.ones(4), jnp.array([1.0, 0, 0, 0]), jnp.array([0.0, 1, 0, 0]))
     lv = np.asarray(curriculum.levels(s1))
     assert lv[0] == cfg.max_level and lv[1] == cfg.min_level and lv.dtype == np.float32
-    assert curriculum.summary(s1)["curriculum/level_max"] == 1.0
+    summ = curriculum.summary(s1, cfg.ema)
+    assert summ["curriculum/level_max"] == 1.0
+    # bias-corrected success: env 0 always succeeded (1), the others never (0)
+    assert float(summ["curriculum/success_rate"]) == pytest.approx(0.25, rel=1e-5)
 
 
 def test_curriculum_levels_drive_per_env_training_difficulty():
