@@ -158,14 +158,20 @@ def _np_lagrange(toy, lam0):
     return viol, lam
 
 
+def _np_toy_gae(toy):
+    """(adv, returns) of the reward and of the costs of the toy's rollout (numpy loop)."""
+    a, tr = toy.cfg.agent, toy.traj
+    return (_np_gae_drop(tr["reward"], tr["value"], tr["next_value"], tr["done"],
+                         tr["truncated"], a.gamma, a.gae_lambda),
+            _np_gae_drop(tr["cost"], tr["cost_value"], tr["next_cost_value"], tr["done"],
+                         tr["truncated"], a.cost_gamma, a.cost_gae_lambda))
+
+
 def _np_ppo_lag_policy_loss(toy, state, lam):
     """The PPO-Lagrangian policy loss of the one-minibatch update, rebuilt in numpy."""
     a, tr = toy.cfg.agent, toy.traj
     w = 1.0 - tr["truncated"]
-    adv_r, _ = _np_gae_drop(tr["reward"], tr["value"], tr["next_value"], tr["done"],
-                            tr["truncated"], a.gamma, a.gae_lambda)
-    adv_c, _ = _np_gae_drop(tr["cost"], tr["cost_value"], tr["next_cost_value"], tr["done"],
-                            tr["truncated"], a.cost_gamma, a.cost_gae_lambda)
+    (adv_r, _), (adv_c, _) = _np_toy_gae(toy)
     adv_r, _, _ = _np_normalize(adv_r, w, a.adv_eps)
     adv_c, _, _ = _np_normalize(adv_c, w, a.adv_eps, a.cost_adv_std_min)
     adv_c = np.where(np.any(tr["cost"] != 0, axis=(0, 1)), adv_c, 0.0)
@@ -354,12 +360,9 @@ def test_critic_explained_variance_metrics(toy):
     """``critic/value_ev`` and ``critic/cost_value_ev/<cost>``: the rollout's critic
     values against its GAE returns (numpy loop), weighted as the losses (time-outs out),
     EV = 1 - Var(R - V) / Var(R); and the weighted mean returns."""
-    a, tr = toy.cfg.agent, toy.traj
+    tr = toy.traj
     w = 1.0 - tr["truncated"]
-    _, ret_r = _np_gae_drop(tr["reward"], tr["value"], tr["next_value"], tr["done"],
-                            tr["truncated"], a.gamma, a.gae_lambda)
-    _, ret_c = _np_gae_drop(tr["cost"], tr["cost_value"], tr["next_cost_value"], tr["done"],
-                            tr["truncated"], a.cost_gamma, a.cost_gae_lambda)
+    (_, ret_r), (_, ret_c) = _np_toy_gae(toy)
 
     def wvar(x):
         ww = w.reshape(w.shape + (1,) * (x.ndim - 2))
