@@ -138,18 +138,24 @@ def test_warm_start_copies_matching_parameters_only(setup, tmp_path):
     assert any("train.init_from=" in x and "ignored" in x for x in lines), lines
 
 
+def _one_step_export(setup, path, seed: int, with_run_state: bool = False):
+    """A state after one train step from ``seed`` and its export with critics (step 1)
+    at ``path`` (with its run state if asked) -> (state, export path)."""
+    cfg, _, learner = setup
+    a, _ = learner.train_step(learner.init(jax.random.PRNGKey(seed)))
+    host = jax.device_get(a)
+    run_state = ckpt_lib.run_leaves(host) if with_run_state else None
+    return a, ckpt_lib.export_policy(str(path), host.params, host.normalizer, cfg,
+                                     learner.spec, critics=True, step=1, run_state=run_state)
+
+
 def test_warm_start_from_other_costs_keeps_the_cost_head_fresh(setup, tmp_path):
     # A source trained with other costs (here the same two, in the other order, so every
     # shape matches): its cost critic's output layer would predict the wrong costs, so it
     # stays fresh; the layers below it are copied. Its run (per-cost Lagrange
     # multipliers) cannot be continued.
     cfg, env, learner = setup
-    a = learner.init(jax.random.PRNGKey(31))
-    a, _ = learner.train_step(a)
-    host = jax.device_get(a)
-    full = ckpt_lib.export_policy(str(tmp_path / "full"), host.params, host.normalizer, cfg,
-                                  learner.spec, critics=True, step=1,
-                                  run_state=ckpt_lib.run_leaves(host))
+    a, full = _one_step_export(setup, tmp_path / "full", 31, with_run_state=True)
     spec = dict(learner.spec, cost_names=list(reversed(learner.spec["cost_names"])))
     fresh = learner.init(jax.random.PRNGKey(32))
     b, report = ckpt_lib.warm_start(fresh, full, spec)
@@ -172,11 +178,8 @@ def test_warm_start_from_a_policy_export(setup, tmp_path):
     # warm-started from it gets every parameter and the normalizer; from an actor-only
     # export, the critics stay fresh.
     cfg, env, learner = setup
-    a = learner.init(jax.random.PRNGKey(21))
-    a, _ = learner.train_step(a)
+    a, full = _one_step_export(setup, tmp_path / "full", 21)
     host = jax.device_get(a)
-    full = ckpt_lib.export_policy(str(tmp_path / "full"), host.params, host.normalizer, cfg,
-                                  learner.spec, critics=True, step=1)
     actor = ckpt_lib.export_policy(str(tmp_path / "actor"), host.params, host.normalizer, cfg,
                                    learner.spec)
     fresh = learner.init(jax.random.PRNGKey(22))

@@ -93,6 +93,16 @@ def gae(rewards: jax.Array, values: jax.Array, next_values: jax.Array, done: jax
     return adv, adv + values
 
 
+def _moments(x: jax.Array, weights: jax.Array | None, cost_axis: bool):
+    """Weighted mean and variance over the batch axes of x [*n] (or [*n, m] with
+    ``cost_axis``: per cost); weights [*n] or None."""
+    if weights is None:
+        weights = jnp.ones(x.shape[: x.ndim - int(cost_axis)], x.dtype)
+    axes = tuple(range(weights.ndim))
+    mu = wmean(x, weights, axis=axes)
+    return mu, wmean((x - mu) ** 2, weights, axis=axes)
+
+
 def normalize_advantages(adv: jax.Array, weights: jax.Array | None = None,
                          cost_axis: bool = False, eps: float = 1e-8, std_min: float = 0.0):
     """(adv - μ) / (σ + eps) over the batch (per cost when ``cost_axis``).
@@ -104,11 +114,8 @@ def normalize_advantages(adv: jax.Array, weights: jax.Array | None = None,
         critic noise) is not blown up to unit variance.
     Returns: (normalized adv, μ, σ) with μ, σ f32 [] or [m] (σ floored, without eps).
     """
-    if weights is None:
-        weights = jnp.ones(adv.shape[: adv.ndim - int(cost_axis)], adv.dtype)
-    axes = tuple(range(weights.ndim))
-    mu = wmean(adv, weights, axis=axes)
-    sigma = jnp.sqrt(wmean((adv - mu) ** 2, weights, axis=axes))
+    mu, var = _moments(adv, weights, cost_axis)
+    sigma = jnp.sqrt(var)
     if std_min and std_min > 0:
         sigma = jnp.maximum(sigma, std_min)
     return (adv - mu) / (sigma + eps), mu, sigma
@@ -123,16 +130,9 @@ def explained_variance(pred: jax.Array, target: jax.Array, weights: jax.Array | 
     Shapes: pred, target [*n] or, with ``cost_axis``, [*n, m]; weights [*n] or None.
     Returns f32 [] or [m].
     """
-    if weights is None:
-        weights = jnp.ones(target.shape[: target.ndim - int(cost_axis)], target.dtype)
-    axes = tuple(range(weights.ndim))
-
-    def var(x):
-        mu = wmean(x, weights, axis=axes)
-        return wmean((x - mu) ** 2, weights, axis=axes)
-
-    v_t = var(target)
-    return jnp.where(v_t > 1e-12, 1.0 - var(target - pred) / jnp.maximum(v_t, 1e-12), 0.0)
+    v_t = _moments(target, weights, cost_axis)[1]
+    v_res = _moments(target - pred, weights, cost_axis)[1]
+    return jnp.where(v_t > 1e-12, 1.0 - v_res / jnp.maximum(v_t, 1e-12), 0.0)
 
 
 def mask_absent_costs(costs: jax.Array, adv_c: jax.Array, mu_c: jax.Array):

@@ -138,13 +138,9 @@ def random_obstacles(key, slot_kinds, start_xy, goal_xy, cfg, difficulty):
         pos = jnp.where(moving[:, None], pos, cleared.pos)
         active = jnp.where(moving, active, cleared.active)
     o = o.replace(pos=pos, yaw=yaw, size=size, vel=vel, active=active, human=is_cap)
-    # D_obs from the robot's axis at the start and the goal, as the evaluation scenarios
-    # clear them (_finish), not the distance to an obstacle's centre: a 1 m wall centred
-    # 1.2 m away used to put a start 0.5 m from its face, inside the distance cost.
-    z0, z1 = jnp.asarray(ROBOT_AXIS_Z[0]), jnp.asarray(ROBOT_AXIS_Z[1])
-    d_start = geometry.segment_distance(start_xy, z0, z1, o)[0]
-    d_goal = geometry.segment_distance(goal_xy, z0, z1, o)[0]
-    return o.replace(active=active & (d_start > cfg.clear_radius) & (d_goal > cfg.clear_radius))
+    # By D_obs, as the evaluation scenarios clear them (_finish), not the distance to an
+    # obstacle's centre: a 1 m wall centred 1.2 m away put a start 0.5 m from its face.
+    return o.replace(active=_clear_of_ends(o, start_xy, goal_xy, cfg.clear_radius))
 
 
 def training_layout(key, slot_kinds, cfg, difficulty) -> Layout:
@@ -173,13 +169,12 @@ def path_blocked(layout: Layout, radius: float = BLOCK_RADIUS,
     such a layout, so the success rate of these episodes is the part of the curriculum's
     success that obstacle avoidance earns (blind, it is ~0; the curriculum's own level
     settles where a blind tracker succeeds in 2/3 of the goal episodes)."""
-    z0, z1 = jnp.asarray(ROBOT_AXIS_Z[0]), jnp.asarray(ROBOT_AXIS_Z[1])
     s = jnp.linspace(0.0, 1.0, num_points)
     start = layout.start[:2]
     pts = start[None] + s[:, None] * (layout.goal - start)[None]
     o = layout.obstacles
     static = o.replace(active=o.active & (jnp.linalg.norm(o.vel, axis=-1) == 0.0))
-    d = jax.vmap(lambda p: jnp.min(geometry.segment_distance(p, z0, z1, static)[0]))(pts)
+    d = jax.vmap(lambda p: jnp.min(axis_distance(p, static)))(pts)
     return (jnp.min(d) < radius) & ~jnp.asarray(layout.joystick, bool)
 
 
@@ -212,6 +207,19 @@ def joystick_keys(seed: int, num_trials: int) -> jax.Array:
 # second, ...), a static numpy array, so shapes never depend on the key.
 
 ROBOT_AXIS_Z = (0.0, 1.3)  # the env's default robot axis (feet to head) for D_obs
+
+
+def axis_distance(xy: jax.Array, o: obs_lib.Obstacles) -> jax.Array:
+    """``D_obs`` of every slot from a robot axis (``ROBOT_AXIS_Z``) standing at ``xy``
+    [2], f32 [K] (``geometry.FAR`` for an inactive slot)."""
+    z0, z1 = jnp.asarray(ROBOT_AXIS_Z[0]), jnp.asarray(ROBOT_AXIS_Z[1])
+    return geometry.segment_distance(xy, z0, z1, o)[0]
+
+
+def _clear_of_ends(o: obs_lib.Obstacles, start_xy, goal_xy, radius) -> jax.Array:
+    """``o.active`` without the slots within ``radius`` (D_obs) of the start or the goal."""
+    return (o.active & (axis_distance(start_xy, o) > radius)
+            & (axis_distance(goal_xy, o) > radius))
 START_CLEAR = 1.0  # no obstacle within this D_obs (robot axis) of start or goal at t = 0
 NOMINAL_ROBOT_SPEED = 0.8  # evaluation goal speed; crossing agents are timed with it
 
@@ -296,10 +304,7 @@ def footprint_radius(o: obs_lib.Obstacles) -> jax.Array:
 def _finish(o: obs_lib.Obstacles, start_xy, goal_xy) -> obs_lib.Obstacles:
     """Drops slots within START_CLEAR (D_obs from the robot axis) of the start or the goal
     at t = 0; parks unused slots."""
-    z0, z1 = jnp.asarray(ROBOT_AXIS_Z[0]), jnp.asarray(ROBOT_AXIS_Z[1])
-    d_s = geometry.segment_distance(start_xy, z0, z1, o)[0]
-    d_g = geometry.segment_distance(goal_xy, z0, z1, o)[0]
-    active = o.active & (d_s > START_CLEAR) & (d_g > START_CLEAR)
+    active = _clear_of_ends(o, start_xy, goal_xy, START_CLEAR)
     park = jnp.asarray(obs_lib.PARK_POS, jnp.float32)
     return o.replace(active=active, pos=jnp.where(active[:, None], o.pos, park),
                      vel=jnp.where(active[:, None], o.vel, 0.0))
