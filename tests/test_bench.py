@@ -432,3 +432,31 @@ def test_lidar_bench_writes_each_case_and_refuses_unknown_casters(tmp_path, monk
     res = json.loads(open(out).read())["results"]
     assert [(r["caster"], r["rays"], r["status"]) for r in res] == [("ours_static", 50, "ok")]
     assert res[0]["rays_per_s"] > 0
+
+
+def test_toy_cost_floor_reaches_the_learner_and_summarizes():
+    # bench.toy_cost_floor: the floor it sets is the σ_C the learner logs once the raw
+    # std is below it (a floor of 1e3 on the toy's hazard advantages), and not otherwise;
+    # the summary takes NaN-aware means over the last steps.
+    from bench import toy_cost_floor
+
+    raw = toy_cost_floor.run(0.0, seed=0, steps=2)
+    floored = toy_cost_floor.run(1e3, seed=0, steps=2)
+    assert all(len(v) == 2 for v in raw.values())
+    key = "constraint/cost_adv_std/hazard"
+    sig_raw, sig_fl = raw[key], floored[key]
+    assert np.all(sig_raw < 1e3) and np.all(sig_raw > 0)
+    np.testing.assert_allclose(sig_fl, 1e3)
+    # the first step's rollout is the same for both (same seed, same initial policy)
+    assert raw["rollout/reward"][0] == floored["rollout/reward"][0]
+    series = {k: np.zeros(30) for k in toy_cost_floor.KEYS}
+    series["rollout/reward"] = np.arange(30.0)  # last 20: 10..29, mean 19.5
+    series["episode_end/success"] = np.where(np.arange(30) % 2, 1.0, np.nan)  # NaN-aware: 1
+    series["constraint/cost_adv_std/hazard"] = np.r_[np.full(10, 2.0), np.full(20, 0.5)]
+    s = toy_cost_floor.summary(series)
+    assert s["reward"] == 19.5 and s["success"] == 1.0
+    assert s["sigma_first"] == 2.0 and s["sigma_last"] == 0.5
+    with pytest.raises(ValueError, match="floors"):
+        toy_cost_floor._floats("0,-1")
+    with pytest.raises(ValueError, match="floors"):
+        toy_cost_floor._floats("a")
