@@ -460,3 +460,40 @@ def test_toy_cost_floor_reaches_the_learner_and_summarizes():
         toy_cost_floor._floats("0,-1")
     with pytest.raises(ValueError, match="floors"):
         toy_cost_floor._floats("a")
+
+
+def test_mirror_probe_reflects_layouts_and_classifies():
+    # bench.mirror_probe: the mirrored layout is the world's reflection y -> -y, so every
+    # obstacle's D_obs from a robot axis at (x, y) equals the original's at (x, -y) (boxes
+    # with their yaw negated included), twice mirrored is the layout itself, and the
+    # excursion / verdict rules by hand.
+    import jax
+
+    from bench import mirror_probe
+    from shc.envs import scenarios as scen
+
+    for name in ("ablation", "narrow", "cluttered"):
+        lay = scen.make_layouts(name, scen.trial_keys(name, 0, 2))
+        mir = mirror_probe.mirror_layout(lay)
+        back = mirror_probe.mirror_layout(mir)
+        for a, b in zip(jax.tree.leaves(lay), jax.tree.leaves(back)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        np.testing.assert_allclose(np.asarray(mir.goal[:, 1]), -np.asarray(lay.goal[:, 1]))
+        pts = np.random.default_rng(0).uniform([-1.0, -3.0], [7.0, 3.0], (40, 2))
+        for t in range(2):
+            o = jax.tree.map(lambda x: x[t], lay.obstacles)
+            om = jax.tree.map(lambda x: x[t], mir.obstacles)
+            d = np.stack([np.asarray(scen.axis_distance(p, o)) for p in pts])
+            dm = np.stack([np.asarray(scen.axis_distance(p * [1, -1], om)) for p in pts])
+            active = np.asarray(o.active)
+            np.testing.assert_allclose(dm[:, active], d[:, active], atol=1e-5)
+        empty = mirror_probe.without_obstacles(lay)
+        assert not np.asarray(empty.obstacles.active).any()
+        np.testing.assert_array_equal(np.asarray(empty.goal), np.asarray(lay.goal))
+    xy = np.array([[0.0, 0.0], [1.0, 0.4], [2.0, -0.9], [3.0, 2.0]])
+    alive = np.array([True, True, True, False])  # the dead step's y = 2 does not count
+    assert mirror_probe.lateral_excursion(xy, alive, 4) == -0.9
+    assert mirror_probe.lateral_excursion(xy, alive, 2) == 0.4
+    assert mirror_probe.classify(0.8, 0.5, 0.3) == "mirrors"
+    assert mirror_probe.classify(0.8, -0.5, 0.3) == "same world side"
+    assert mirror_probe.classify(0.8, -0.2, 0.3) == "straight"
