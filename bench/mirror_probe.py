@@ -5,7 +5,7 @@ mirror images.
         [--scenarios ablation,cluttered,narrow] [--trials 10] [--seconds 8]
 
 Each trial layout of the chosen evaluation scenarios (``scenarios.trial_keys``, seed 0, as
-``shc.evaluate`` draws them) is run twice with the deterministic policy in MJX: as drawn and
+``shc.evaluate`` draws them) is run with the deterministic policy in MJX as drawn and
 mirrored in the start-goal frame's lateral axis (every obstacle's, the start's and the goal's
 ``y`` negated, yaws and lateral velocities too: the world's reflection ``y -> -y``, a valid
 layout of its own; the scenarios start at the origin with the goal ahead on ``+x``, so

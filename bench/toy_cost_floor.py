@@ -13,8 +13,9 @@ cost's advantages are no longer scaled up (the G1 variants: 0, the paper's plain
 normalization; the toy config: 0.05). This trains the toy's P3O (``configs/g1.py:toy``,
 the hazard disc on the straight line, cost limits as configured there) with each floor
 for ``--steps`` train steps per seed and prints, per floor (means over seeds): reward and
-hazard / wall cost per step and the success rate over the last 20 steps, the mean episode
-length of the goal episodes there (a wider or slower detour is longer), and the
+hazard / wall cost per step and the success rate over the last 20 steps, the mean length
+of the episodes that ended there (nearly all reach the goal; a wider or slower detour is
+longer), and the
 hazard's ``σ_C`` at the start and at the end. The toy is not the G1: it says whether the
 mechanism exists on a task where the answer takes minutes, not what a G1 floor should be.
 """
@@ -45,17 +46,11 @@ def _floats(text: str) -> list[float]:
     return vals
 
 
-def run(floor: float, seed: int, steps: int, overrides=None) -> dict[str, np.ndarray]:
+def run(floor: float, seed: int, steps: int) -> dict[str, np.ndarray]:
     """Train the toy P3O with ``agent.cost_adv_std_min = floor``; per-step metric series."""
     cfg = g1_configs.get_config("toy")
     with cfg.unlocked():
         cfg.agent.cost_adv_std_min = float(floor)
-        for k, v in (overrides or {}).items():
-            node = cfg
-            *path, leaf = k.split(".")
-            for p in path:
-                node = node[p]
-            node[leaf] = v
     learner = learner_lib.make_learner(ToyEnv(cfg.env), cfg)
     state = learner.init(jax.random.PRNGKey(seed))
     out = {k: [] for k in KEYS}
