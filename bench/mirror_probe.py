@@ -79,9 +79,7 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     names = [s for s in args.scenarios.split(",") if s]
     for n in names:
-        if n not in scen.SCENARIOS:
-            raise ValueError(f"--scenarios: unknown scenario {n!r}; "
-                             f"choose from {tuple(scen.SCENARIOS)}")
+        scen._check_name(n)
     if args.trials < 1 or args.seconds <= 0:
         raise ValueError("--trials must be >= 1 and --seconds > 0")
     policy = ev.checkpoint_policy(args.checkpoint)

@@ -28,6 +28,7 @@ import time
 import jax
 import numpy as np
 
+from bench.layout_feasibility import _floats as parse_floats
 from configs import g1 as g1_configs
 from shc.agents import learner as learner_lib
 from shc.envs.toy import ToyEnv
@@ -37,11 +38,8 @@ KEYS = ("rollout/reward", "rollout/cost/hazard", "rollout/cost/wall", "episode_e
 
 
 def _floats(text: str) -> list[float]:
-    try:
-        vals = [float(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise ValueError(f"--floors must be comma-separated numbers, got {text!r}") from None
-    if not vals or any(v < 0 for v in vals):
+    vals = parse_floats(text, "floors")
+    if any(v < 0 for v in vals):
         raise ValueError(f"--floors must be non-negative numbers, got {text!r}")
     return vals
 
