@@ -96,6 +96,9 @@ def _agent(cost_names, **kw) -> ml_collections.ConfigDict:
     a.num_minibatches = 4
     a.adv_eps = 1e-8
     a.cost_adv_std_min = 0.0      # floor on σ_C (0: the paper's plain normalization)
+    a.mirror_coef = 0.0           # symmetry loss weight (an addition; 0: off): the action
+                                  # mean of the mirrored observations against the mirrored
+                                  # mean (losses.mirror_loss, shc.envs.mirror)
     a.mask_absent_costs = True    # a cost that is 0 in the whole batch gets zero advantages
                                   # (not its critic's noise normalized to unit variance)
     a.timeout_bootstrap = "final_value"   # final_value | drop (Brax-style)

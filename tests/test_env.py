@@ -1013,3 +1013,57 @@ def test_brax_adapter_runs_with_brax_wrappers(g1_env):
     np.testing.assert_array_equal(state.info["steps"], [1.0, 1.0])
     np.testing.assert_allclose(state.pipeline_state.pos - first.pipeline_state.pos,
                                [[0.0, 0.1], [0.0, 0.1]], atol=1e-6)
+
+
+def test_mirror_image_of_a_state_steps_to_the_mirror_image_of_its_step(g1_env, g1_fns):
+    """NavEnv.mirror_spec against the env's own observation code: a state reflected in
+    the world's xz plane, stepped with the mirrored action, observes the mirror of what the
+    state observes after the action (in the air: the G1 model is symmetric only to
+    ~0.5 mm at the feet, tests/test_mirror.py)."""
+    from shc.envs import mirror
+
+    reset, step = g1_fns
+    p = nominal_params(g1_env)
+    s = reset(p, jax.random.split(jax.random.PRNGKey(11), 2))
+    for t in range(2):
+        s = step(p, s, 0.2 * jax.random.normal(jax.random.PRNGKey(20 + t), (2, 29)))
+    lift = s.data.qpos.at[:, 2].add(1.0)  # into the air: no contacts in the next step
+    s = s.replace(data=s.data.replace(qpos=lift))
+    spec = g1_env.mirror_spec()
+    perm, sign = np.asarray(spec.action_perm), np.asarray(spec.action_sign)
+    flip = jnp.asarray(mirror.REFLECT, jnp.float32)
+    qv = [mirror.mirror_free_joint(q, v, perm, sign)
+          for q, v in zip(np.asarray(s.data.qpos), np.asarray(s.data.qvel))]
+    warm = [mirror.mirror_free_joint(q, w, perm, sign)[1]
+            for q, w in zip(np.asarray(s.data.qpos), np.asarray(s.data.qacc_warmstart))]
+    data_m = s.data.replace(qpos=jnp.asarray(np.stack([q for q, _ in qv]), jnp.float32),
+                            qvel=jnp.asarray(np.stack([v for _, v in qv]), jnp.float32),
+                            qacc_warmstart=jnp.asarray(np.stack(warm), jnp.float32),
+                            mocap_pos=s.data.mocap_pos * flip)
+    inf, o = s.info, s.info.obstacles
+    cmd_sign = jnp.asarray([1.0, -1.0, -1.0])
+    info_m = inf.replace(
+        command=inf.command * cmd_sign, goal=inf.goal * flip[:2],
+        obstacles=o.replace(pos=o.pos * flip, vel=o.vel * flip, yaw=-o.yaw),
+        last_act=mirror.mirror_action(spec, inf.last_act),
+        last_last_act=mirror.mirror_action(spec, inf.last_last_act),
+        prev_qvel=mirror.mirror_action(spec, inf.prev_qvel),
+        prev_base_vel=inf.prev_base_vel * flip,
+        history=mirror.mirror_obs(spec, {"proprio": inf.history})["proprio"])
+    s_m = s.replace(data=data_m, info=info_m,
+                    obs=mirror.mirror_obs(spec, {"proprio": s.obs["proprio"]}) | {
+                        "privileged": s.obs["privileged"]})
+    act = 0.3 * jax.random.normal(jax.random.PRNGKey(30), (2, 29))
+    t1, t1_m = step(p, s, act), step(p, s_m, mirror.mirror_action(spec, act))
+    assert not np.any(np.asarray(t1.done)) and not np.any(np.asarray(t1_m.done))
+    got = np.asarray(t1_m.obs["proprio"][:, -1])
+    want = np.asarray(mirror.mirror_obs(spec, {"proprio": t1.obs["proprio"]})["proprio"][:, -1])
+    frame = np.asarray(t1.obs["proprio"][:, -1])
+    # Per block of the frame (joint positions, velocities, accelerations, action, base +
+    # command): what the model's asymmetry and float32 leave (measured: 9e-5, 0.005,
+    # 0.23, 0, 0.003), and, for each block, the frame far from its own mirror image.
+    blocks = ((0, 29, 5e-4), (29, 58, 0.02), (58, 87, 1.0), (87, 116, 1e-6), (116, 129, 0.01))
+    for lo, hi, tol in blocks:
+        err = np.abs(got[:, lo:hi] - want[:, lo:hi]).max()
+        assert err <= tol, (lo, hi, err)
+        assert np.abs(want[:, lo:hi] - frame[:, lo:hi]).max() > 10 * tol, (lo, hi)

@@ -113,6 +113,7 @@ from shc import parallel
 from shc.agents import losses
 from shc.agents import networks as nets_lib
 from shc.agents import normalizer as norm_lib
+from shc.envs import mirror as mirror_lib
 
 ALGOS = ("p3o", "ppo", "ppo_lag")
 TIMEOUT_MODES = ("final_value", "drop")
@@ -129,6 +130,9 @@ class RolloutState:
     ep_return: jax.Array    # f32 [B] running undiscounted episode return
     ep_cost: jax.Array      # f32 [B, m] running undiscounted episode cost
     ep_length: jax.Array    # f32 [B]
+    # The GRU carry of the mirrored observations (agent.mirror_coef > 0 with LiDAR): the
+    # carry the actor would have after the mirror image of every step so far; None off
+    carry_mirror: Any = None
 
 
 @flax.struct.dataclass
@@ -321,6 +325,18 @@ def make_learner(env, cfg, mesh=None) -> Learner:
     adv_eps = float(_cfg_get(a, "adv_eps", 1e-8))
     cost_std_min = float(_cfg_get(a, "cost_adv_std_min", 0.0))
     mask_absent = bool(_cfg_get(a, "mask_absent_costs", True))
+    # Symmetry loss (losses.mirror_loss): the env's left-right mirror on the actor's inputs
+    # and outputs (env.mirror_spec(); shc.envs.mirror), weight agent.mirror_coef
+    mirror_coef = float(_cfg_get(a, "mirror_coef", 0.0))
+    if mirror_coef < 0.0:
+        raise ValueError(f"agent.mirror_coef={mirror_coef} must be >= 0")
+    mspec = None
+    if mirror_coef > 0.0:
+        if not hasattr(env, "mirror_spec"):
+            raise ValueError(f"agent.mirror_coef={mirror_coef} needs an env with a left-right "
+                             f"mirror (mirror_spec()); {type(env).__name__} has none")
+        mspec = env.mirror_spec()
+    track_mirror = mspec is not None and networks.has_lidar  # a GRU carry to mirror
     lr_schedule = str(_cfg_get(a, "lr_schedule", "constant"))
     if lr_schedule not in LR_SCHEDULES:  # any other string was a constant rate, silently
         raise ValueError(f"agent.lr_schedule={lr_schedule!r}; expected one of {LR_SCHEDULES}")
@@ -364,7 +380,9 @@ def make_learner(env, cfg, mesh=None) -> Learner:
                                     first=jnp.ones((B,), jnp.float32),
                                     ep_return=jnp.zeros((B,), jnp.float32),
                                     ep_cost=jnp.zeros((B, m), jnp.float32),
-                                    ep_length=jnp.zeros((B,), jnp.float32)))
+                                    ep_length=jnp.zeros((B,), jnp.float32),
+                                    carry_mirror=(networks.init_carry((B,)) if track_mirror
+                                                  else None)))
 
     def per_env(x) -> bool:
         return len(x.shape) >= 1 and x.shape[0] == B
@@ -409,11 +427,19 @@ def make_learner(env, cfg, mesh=None) -> Learner:
         obs_n = norm_lib.normalize(normalizer, obs, obs_clip)
         return networks.apply_step(params, obs_n, carry, first)
 
+    def mirrored_obs_n(normalizer, obs):
+        # the raw observations mirrored, then normalized as the policy sees them
+        return norm_lib.normalize(normalizer, mirror_lib.mirror_obs(mspec, obs), obs_clip)
+
     # -- rollout ------------------------------------------------------------------
     def rollout(params, normalizer, ro: RolloutState, pool, p_env, key):
         def body(c, k):
-            env_state, carry, first, ep_ret, ep_cost, ep_len = c
+            env_state, carry, first, ep_ret, ep_cost, ep_len, carry_m = c
             out, carry_out = policy_out(params, normalizer, env_state.obs, carry, first)
+            if track_mirror:  # the actor's GRU along the mirrored episode (actor only)
+                _, carry_m = networks.apply_step(params, mirrored_obs_n(normalizer,
+                                                                        env_state.obs),
+                                                 carry_m, first, critics=False)
             noise = jax.random.normal(k, out["mean"].shape, out["mean"].dtype)
             action = out["mean"] + jnp.exp(out["log_std"]) * noise
             logp = nets_lib.gaussian_log_prob(out["mean"], out["log_std"], action)
@@ -437,14 +463,15 @@ def make_learner(env, cfg, mesh=None) -> Learner:
             tr["ep_return"], tr["ep_cost"], tr["ep_length"] = ep_ret, ep_cost, ep_len
             keep = 1.0 - done
             new_c = (reset_done_envs(done, nxt, pool), carry_out, done, ep_ret * keep,
-                     ep_cost * keep[:, None], ep_len * keep)
+                     ep_cost * keep[:, None], ep_len * keep, carry_m)
             return on_envs(new_c), on_envs(tr)
 
-        c0 = (ro.env_state, ro.carry, ro.first, ro.ep_return, ro.ep_cost, ro.ep_length)
+        c0 = (ro.env_state, ro.carry, ro.first, ro.ep_return, ro.ep_cost, ro.ep_length,
+              ro.carry_mirror)
         c, traj = jax.lax.scan(body, on_envs(c0), jax.random.split(key, T))
         traj = on_time_envs(traj)
         new_ro = RolloutState(env_state=c[0], carry=c[1], first=c[2], ep_return=c[3],
-                              ep_cost=c[4], ep_length=c[5])
+                              ep_cost=c[4], ep_length=c[5], carry_mirror=c[6])
         if timeout_mode == "drop":
             boot, _ = policy_out(params, normalizer, new_ro.env_state.obs, new_ro.carry,
                                  new_ro.first)
@@ -476,6 +503,14 @@ def make_learner(env, cfg, mesh=None) -> Learner:
                                    cost_value_clip, w, cost_axis=True)
         entropy = nets_lib.gaussian_entropy(out["log_std"])
         total = pi_loss + vf_coef * v_loss + cvf_coef * c_loss - ent_coef * entropy
+        if mspec is not None:
+            carry_m = mb["carry0_mirror"] if track_mirror else mb["carry0"]
+            out_m, _ = networks.apply(params, mirrored_obs_n(normalizer, mb["obs"]), carry_m,
+                                      mb["first"], critics=False)
+            sym = losses.mirror_loss(out["mean"], out_m["mean"], mspec.action_perm,
+                                     mspec.action_sign, w)
+            total = total + mirror_coef * sym
+            aux["loss/mirror"] = sym
         aux.update({"loss/policy": pi_loss, "loss/value": v_loss, "loss/cost_value": c_loss,
                     "loss/total": total, "train/entropy": entropy,
                     "train/kl": losses.approx_kl(logp, mb["logp"], w),
@@ -579,7 +614,7 @@ def make_learner(env, cfg, mesh=None) -> Learner:
                 "adv_r": adv_r_n, "adv_c": adv_c_n, "ret_r": ret_r, "ret_c": ret_c,
                 "weight": weight}
         data = on_time_envs(data)
-        carry0 = on_envs(ro0.carry)
+        carry0 = on_envs((ro0.carry, ro0.carry_mirror))
 
         # One flat scan over epochs x minibatches. Row r of the envs is r*M .. r*M+M-1;
         # ``cols[i, r]`` is the column of row r that minibatch i takes (for every epoch,
@@ -589,8 +624,10 @@ def make_learner(env, cfg, mesh=None) -> Learner:
         cols = jax.lax.with_sharding_constraint(cols, time_env_sh)
 
         def minibatch(c, col):
-            mb, mb_carry = take_minibatch(data, carry0, col)
+            mb, (mb_carry, mb_carry_m) = take_minibatch(data, carry0, col)
             mb["carry0"] = mb_carry
+            if track_mirror:
+                mb["carry0_mirror"] = mb_carry_m
             return sgd_step(c, mb)
 
         c0 = (state.params, state.opt_state, state.normalizer, stats, lagrange)

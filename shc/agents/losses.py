@@ -1,4 +1,5 @@
-"""Pure loss functions: GAE, PPO clip, normalized P3O, PPO-Lagrangian, value losses.
+"""Pure loss functions: GAE, PPO clip, normalized P3O, PPO-Lagrangian, value losses, the
+symmetry (mirror) loss.
 
 Conventions
 -----------
@@ -271,3 +272,25 @@ def approx_kl(log_prob: jax.Array, old_log_prob: jax.Array, weights=None) -> jax
 
 def clip_fraction(ratio: jax.Array, clip_eps: float, weights=None) -> jax.Array:
     return wmean((jnp.abs(ratio - 1.0) > clip_eps).astype(jnp.float32), weights)
+
+
+def mirror_loss(mean: jax.Array, mean_mirrored: jax.Array, action_perm: jax.Array,
+                action_sign: jax.Array, weights=None) -> jax.Array:
+    """Symmetry loss (Yu, Turk and Liu, "Learning symmetric and low-energy locomotion",
+    2018): the action mean of the mirrored observations against the mirrored action mean.
+
+    Args:
+      mean: f32 [T, B, A], the policy's action mean for the observations.
+      mean_mirrored: f32 [T, B, A], its action mean for the mirrored observations
+        (:func:`shc.envs.mirror.mirror_obs`, with the GRU carried along the mirrored
+        sequence).
+      action_perm, action_sign: i32 [A], f32 [A], the mirror on actions
+        (``mirrored[i] = sign[i] * a[perm[i]]``).
+      weights: [T, B] sample weights.
+    Returns:
+      scalar: the weighted mean over samples of ``0.5 * |mean_mirrored - M(mean)|^2`` (summed
+      over the action dims). Zero for a mirror-symmetric policy.
+    """
+    target = jnp.take(mean, action_perm, axis=-1) * action_sign
+    per = 0.5 * jnp.sum(jnp.square(mean_mirrored - target), axis=-1)
+    return wmean(per, weights)

@@ -273,6 +273,14 @@ class NavEnv:
             spec.update(self._lidar.spec)
         self.observation_spec = spec
 
+    def mirror_spec(self):
+        """The left-right mirror on the actor's observations and the actions
+        (:mod:`shc.envs.mirror`; the symmetry loss, ``agent.mirror_coef``)."""
+        from shc.envs import mirror
+        spec = mirror.make_spec(*mirror.model_joint_mirror(self.mj_model))
+        assert spec.proprio_perm.shape == (self.proprio_size,)
+        return spec
+
     @property
     def reward_scales(self) -> dict[str, float]:
         """{term name: weight} of the enabled reward terms (``env.reward_scales`` less

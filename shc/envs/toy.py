@@ -223,6 +223,18 @@ class ToyEnv:
     def _apply_curriculum(self, params: ToyParams, cur) -> ToyParams:
         return params.replace(hazard_radius=params.hazard_radius * (0.5 + 0.5 * cur["level"]))
 
+    def mirror_spec(self):
+        """The mirror ``y -> -y`` (:mod:`shc.envs.mirror`; the symmetry loss,
+        ``agent.mirror_coef``): every x-y pair of the proprio frame and the action flips
+        its y. The hazard's ``hazard_offset`` makes the toy world itself asymmetric (one
+        detour is shorter), so there the loss is a bias, not a symmetry of the task."""
+        from shc.envs import mirror
+        sign = jnp.asarray([1.0, -1.0] * 3, jnp.float32)
+        return mirror.MirrorSpec(proprio_perm=jnp.arange(6, dtype=jnp.int32),
+                                 proprio_sign=sign,
+                                 action_perm=jnp.arange(2, dtype=jnp.int32),
+                                 action_sign=jnp.asarray([1.0, -1.0], jnp.float32))
+
     # -- helpers --------------------------------------------------------------------
     def _frame(self, params, pos, vel, action):
         return jnp.concatenate([params.goal - pos, vel / self.max_step, action]).astype(jnp.float32)
