@@ -719,8 +719,20 @@ def test_a_fall_in_a_joystick_episode_leaves_the_obstacle_level(g1_env):
     lv = np.asarray(cur_lib.levels(g1_env.update_curriculum(cur, one, metrics)))
     cfg = g1_env.cfg.curriculum
     assert cfg.step_down > 0 and cfg.min_level < 0.5 - cfg.step_down
-    np.testing.assert_allclose(lv, [min(0.5 + cfg.step_timeout, cfg.max_level),
-                                    0.5 - cfg.step_down], atol=1e-6)
+    np.testing.assert_allclose(lv, [0.5, 0.5 - cfg.step_down], atol=1e-6)
+    # ... also where time-outs move the level: with step_timeout = -0.02 a goal episode's
+    # time-out lowers it, a joystick episode's time-out holds it
+    import copy
+    import types
+
+    from shc.envs import nav
+    cur_cfg = copy.deepcopy(cfg)
+    with cur_cfg.unlocked():
+        cur_cfg.step_timeout = -0.02
+    host = types.SimpleNamespace(cfg=types.SimpleNamespace(curriculum=cur_cfg))
+    metrics = dict(metrics, fall=zero)  # both time out
+    lv = np.asarray(cur_lib.levels(nav.NavEnv.update_curriculum(host, cur, one, metrics)))
+    np.testing.assert_allclose(lv, [0.5, 0.48], atol=1e-6)
 
 
 def test_time_out_goal_reach_push_and_command_resampling(g1_env, g1_fns):

@@ -454,6 +454,16 @@ def test_curriculum_level_steps_per_outcome():
     # the default config keeps the level on a time-out (step_timeout = 0)
     st3 = curriculum.update(st, jnp.ones(5), jnp.zeros(5), jnp.zeros(5), _cur_cfg())
     np.testing.assert_allclose(np.asarray(st3.level), np.full(5, 0.5), rtol=1e-6)
+    # a negative step_timeout lowers the level on a time-out; ``hold`` ends leave it (and
+    # still count as episodes, as non-successes)
+    neg = _cur_cfg(init_level=0.5, step_timeout=-0.03)
+    hold = jnp.array([0.0, 1.0, 1.0, 0.0, 0.0])
+    st4 = curriculum.update(st, done, jnp.zeros(5), jnp.array([0.0, 0.0, 1.0, 0.0, 0.0]), neg,
+                            hold=hold)
+    np.testing.assert_allclose(np.asarray(st4.level), [0.47, 0.5, 0.4, 0.5, 0.47], rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(st4.episodes), [1, 1, 1, 0, 1])
+    with pytest.raises(ValueError, match="step_down must be >= 0"):
+        curriculum.init(2, _cur_cfg(step_down=-0.1))
 
 
 def test_unknown_lr_schedule_is_refused():

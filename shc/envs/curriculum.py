@@ -8,8 +8,10 @@ one of its episodes ends:
 
 * success (goal reached, no collision, no fall): ``+ step_up``;
 * failure (collision or fall): ``- step_down``;
-* any other end (time-out, or an obstacle-free joystick episode): ``+ step_timeout``
-  (0 by default);
+* any other end (a time-out): ``+ step_timeout`` (0 by default; < 0 lowers the level, so
+  a policy that times out at a level does not climb past it on its rare goals);
+* an end the caller marks ``hold`` (the G1 env: obstacle-free joystick episodes, which say
+  nothing about the obstacle level): no change;
 
 then it is clipped to ``[min_level, max_level]``. An env that keeps failing thus
 gets easier layouts, one that keeps succeeding harder ones, and the batch spreads
@@ -45,7 +47,7 @@ def default_config() -> ml_collections.ConfigDict:
     c.init_spread = 0.0  # envs start evenly spread over [init_level, init_level + init_spread]
     c.step_up = 0.05  # per successful episode
     c.step_down = 0.1  # per collision / fall
-    c.step_timeout = 0.0  # per other episode end (time-out, joystick episode)
+    c.step_timeout = 0.0  # per other episode end (time-out); may be < 0
     c.min_level = 0.0
     c.max_level = 1.0
     c.ema = 0.05  # smoothing of the per-env success-rate statistic
@@ -62,13 +64,14 @@ class CurriculumState:
 
 
 def check_config(cfg: ml_collections.ConfigDict) -> None:
-    """Raises ValueError unless 0 <= min_level <= max_level <= 1, the steps are >= 0 and
-    0 < ema <= 1 (a swapped pair of bounds silently pinned every level to max_level)."""
+    """Raises ValueError unless 0 <= min_level <= max_level <= 1, step_up, step_down and
+    init_spread are >= 0 (step_timeout may take either sign) and 0 < ema <= 1 (a swapped
+    pair of bounds silently pinned every level to max_level)."""
     lo, hi = float(cfg.min_level), float(cfg.max_level)
     if not 0.0 <= lo <= hi <= 1.0:
         raise ValueError(f"env.curriculum needs 0 <= min_level <= max_level <= 1, got "
                          f"min_level={lo}, max_level={hi}")
-    for k in ("step_up", "step_down", "step_timeout", "init_spread"):
+    for k in ("step_up", "step_down", "init_spread"):
         if float(cfg.get(k, 0.0)) < 0:  # (older saved configs lack some keys)
             raise ValueError(f"env.curriculum.{k} must be >= 0, got {cfg[k]}")
     if not 0.0 < float(cfg.get("ema", 0.05)) <= 1.0:
@@ -87,7 +90,7 @@ def init(num_envs: int, cfg: ml_collections.ConfigDict | None = None) -> Curricu
 
 
 def update(state: CurriculumState, done, success, failure,
-           cfg: ml_collections.ConfigDict) -> CurriculumState:
+           cfg: ml_collections.ConfigDict, hold=None) -> CurriculumState:
     """Moves the level of every env whose episode ended this step.
 
     Args:
@@ -96,11 +99,15 @@ def update(state: CurriculumState, done, success, failure,
         both are set (the env never sets both).
       cfg: the curriculum settings (:func:`default_config`; Python numbers, constants
         of the compiled step).
+      hold: optional [num_envs] (bool or 0/1): ends that leave the level as it is (they
+        still count as episodes, and as non-successes in the success rate).
     """
     d = jnp.asarray(done) > 0
     s = d & (jnp.asarray(success) > 0)
     f = d & ~s & (jnp.asarray(failure) > 0)
     other = d & ~s & ~f
+    if hold is not None:
+        other = other & ~(jnp.asarray(hold) > 0)
     delta = (jnp.where(s, float(cfg.step_up), 0.0) - jnp.where(f, float(cfg.step_down), 0.0)
              + jnp.where(other, float(cfg.step_timeout), 0.0))
     level = jnp.clip(state.level + delta, float(cfg.min_level), float(cfg.max_level))

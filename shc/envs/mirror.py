@@ -22,9 +22,10 @@ the mirrored actions. This module holds the maps that the symmetry loss
 * the LiDAR points in the sensor frame: ``(x, -y, z)``. The G1's sensor is mounted on the
   torso's sagittal plane (``y`` offset 0.03 mm) with roll pi and a pitch, both of which keep
   the sensor's xz plane on the torso's, so the reflection is ``y -> -y`` in the sensor frame
-  too. The Mid-360 pattern is not itself symmetric ray by ray; the mirrored cloud is a cloud
-  of the mirrored world under another (equally likely) scan window, which the set encoder
-  (a max over points) reads the same way.
+  too. The Mid-360 pattern is not itself symmetric ray by ray: the mirrored cloud is the
+  mirrored world scanned with every azimuth negated, a pattern of the same coverage and
+  density that the policy never saw as such; the set encoder (pooling over points) does not
+  see the points' order.
 
 The privileged critic inputs are not mirrored: only the actor enters the symmetry loss.
 """

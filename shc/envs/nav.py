@@ -334,15 +334,16 @@ class NavEnv:
 
     def update_curriculum(self, cur, done, metrics):
         """Per-env level update from this unroll's episode ends (``done`` [T, B])."""
-        # A fall in an obstacle-free joystick episode is no failure at the obstacle level
-        # (curriculum module doc: those ends count as "any other end").
-        failure = (jnp.maximum(metrics["collision"], metrics["fall"])
-                   * (1.0 - metrics["joystick"]))
+        # A fall in an obstacle-free joystick episode is no failure at the obstacle level,
+        # and its end (fall or time-out) leaves the level as it is (``hold``).
+        joystick = metrics["joystick"]
+        failure = jnp.maximum(metrics["collision"], metrics["fall"]) * (1.0 - joystick)
 
         def body(c, x):
-            return curriculum_lib.update(c, *x, self.cfg.curriculum), None
+            d, s, f, h = x
+            return curriculum_lib.update(c, d, s, f, self.cfg.curriculum, hold=h), None
 
-        cur, _ = jax.lax.scan(body, cur, (done, metrics["success"], failure))
+        cur, _ = jax.lax.scan(body, cur, (done, metrics["success"], failure, joystick))
         return cur
 
     def curriculum_metrics(self, cur):
