@@ -547,6 +547,16 @@ def test_proxemic_comfort_is_not_gated_by_the_comfort_range():
     assert float(rewards.proxemic_comfort(q, SETTINGS)) == pytest.approx(
         np.exp(-SETTINGS.alpha_p * (2.0 - SETTINGS.d_social) ** 2))
     assert float(rewards.approach_velocity(q, SETTINGS)) == 0.0  # gated
+    # proxemic_closer_only: the near side only (1 beyond d_social), 0 without a person
+    closer = dataclasses.replace(SETTINGS, proxemic_closer_only=True)
+    assert float(rewards.proxemic_comfort(q, closer)) == 1.0
+    q1 = _quantities(d_human=1.0, d_obs=1.0, eta=eta, base_vel_world=v)
+    assert float(rewards.proxemic_comfort(q1, closer)) == pytest.approx(
+        np.exp(-SETTINGS.alpha_p * 0.2 ** 2))
+    assert float(rewards.proxemic_comfort(q1, closer)) == pytest.approx(
+        float(rewards.proxemic_comfort(q1, SETTINGS)))
+    q_none = _quantities(d_human=geometry.FAR, d_obs=2.0, eta=eta, base_vel_world=v)
+    assert float(rewards.proxemic_comfort(q_none, closer)) == 0.0
 
 
 def test_moving_obstacle_uses_relative_velocity_for_the_cbf():
@@ -725,7 +735,6 @@ def test_a_fall_in_a_joystick_episode_leaves_the_obstacle_level(g1_env):
     import copy
     import types
 
-    from shc.envs import nav
     cur_cfg = copy.deepcopy(cfg)
     with cur_cfg.unlocked():
         cur_cfg.step_timeout = -0.02

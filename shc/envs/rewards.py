@@ -125,6 +125,10 @@ class RewardSettings:
     d_social: float = 1.2
     d_safe: float = 0.8
     comfort_range: float = 1.5
+    # True: proxemic_comfort's Gaussian only on the near side of d_social (1 beyond it while
+    # a person is in the scene), so the term no longer pays the robot to go to people and
+    # stay at d_social from them (an option of ours; False = the paper's two-sided term)
+    proxemic_closer_only: bool = False
     # m/s: tangential_avoidance's head-on part is v_hat . (-eta) scaled by
     # min(1, |v| / tangential_v0), so a robot standing still does not flip between 1 and
     # 0 with millimetre-per-second jitter (an addition: v_hat is undefined at v = 0;
@@ -188,7 +192,8 @@ def _near(q, p):
 
 
 def proxemic_comfort(q, p):
-    return jnp.where(q.d_human < 1e2, jnp.exp(-p.alpha_p * (q.d_human - p.d_social) ** 2), 0.0)
+    d = jnp.minimum(q.d_human, p.d_social) if p.proxemic_closer_only else q.d_human
+    return jnp.where(q.d_human < 1e2, jnp.exp(-p.alpha_p * (d - p.d_social) ** 2), 0.0)
 
 
 def approach_velocity(q, p):
