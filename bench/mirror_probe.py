@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from shc import evaluate as ev
+from shc.envs import mirror
 from shc.envs import obstacles as obs_lib
 from shc.envs import scenarios as scen
 
@@ -38,12 +39,10 @@ from shc.envs import scenarios as scen
 def mirror_layout(layout: scen.Layout) -> scen.Layout:
     """``y -> -y`` of a layout (any leading batch axes): positions, velocities, yaws,
     the start pose and the goal."""
-    o = layout.obstacles
-    flip = jnp.array([1.0, -1.0, 1.0])
-    mo = o.replace(pos=o.pos * flip, vel=o.vel * flip, yaw=-o.yaw)
     start = layout.start * jnp.array([1.0, -1.0, -1.0])
     goal = layout.goal * jnp.array([1.0, -1.0])
-    return layout.replace(obstacles=mo, start=start, goal=goal)
+    return layout.replace(obstacles=mirror.mirror_obstacles(layout.obstacles), start=start,
+                          goal=goal)
 
 
 def without_obstacles(layout: scen.Layout) -> scen.Layout:

@@ -1061,11 +1061,11 @@ def test_mirror_image_of_a_state_steps_to_the_mirror_image_of_its_step(g1_env, g
                             qvel=jnp.asarray(np.stack([v for _, v in qv]), jnp.float32),
                             qacc_warmstart=jnp.asarray(np.stack(warm), jnp.float32),
                             mocap_pos=s.data.mocap_pos * flip)
-    inf, o = s.info, s.info.obstacles
+    inf = s.info
     cmd_sign = jnp.asarray([1.0, -1.0, -1.0])
     info_m = inf.replace(
         command=inf.command * cmd_sign, goal=inf.goal * flip[:2],
-        obstacles=o.replace(pos=o.pos * flip, vel=o.vel * flip, yaw=-o.yaw),
+        obstacles=mirror.mirror_obstacles(inf.obstacles),
         last_act=mirror.mirror_action(spec, inf.last_act),
         last_last_act=mirror.mirror_action(spec, inf.last_last_act),
         prev_qvel=mirror.mirror_action(spec, inf.prev_qvel),

@@ -143,6 +143,13 @@ def mirror_obs(spec: MirrorSpec, obs: Mapping[str, jax.Array]) -> dict:
     return out
 
 
+def mirror_obstacles(o):
+    """An obstacle layout (:class:`shc.envs.obstacles.Obstacles`, any leading axes) reflected
+    ``y -> -y``: positions and velocities, yaws negated."""
+    flip = jnp.asarray(REFLECT, o.pos.dtype)
+    return o.replace(pos=o.pos * flip, vel=o.vel * flip, yaw=-o.yaw)
+
+
 def mirror_free_joint(qpos: np.ndarray, qvel: np.ndarray, joint_perm, joint_sign
                       ) -> tuple[np.ndarray, np.ndarray]:
     """(qpos, qvel) of a floating-base robot (free joint first) -> its mirror image."""
