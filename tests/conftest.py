@@ -80,7 +80,8 @@ def step_quantities(**kw):
                 foot_first_contact=jnp.zeros(2, bool), feet_air_time=jnp.zeros(2),
                 foot_vel_xy=jnp.zeros((2, 2)), d_obs=jnp.asarray(geometry.FAR),
                 eta=jnp.array([1.0, 0.0, 0.0]), rel_vel=z3, d_human=jnp.asarray(geometry.FAR),
-                self_collision=jnp.asarray(False), terminated=jnp.asarray(False))
+                self_collision=jnp.asarray(False), terminated=jnp.asarray(False),
+                goal_dir=jnp.zeros(2), reached=jnp.asarray(False))
 
     def arr(v):
         if isinstance(v, jax.Array):

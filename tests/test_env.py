@@ -1088,3 +1088,58 @@ def test_mirror_image_of_a_state_steps_to_the_mirror_image_of_its_step(g1_env, g
         err = np.abs(got[:, lo:hi] - want[:, lo:hi]).max()
         assert err <= tol, (lo, hi, err)
         assert np.abs(want[:, lo:hi] - frame[:, lo:hi]).max() > 10 * tol, (lo, hi)
+
+
+def test_goal_terms_by_hand():
+    """goal_progress is the horizontal velocity along the goal direction (negative going
+    away, 0 in joystick episodes: goal_dir 0); goal_reached is added after the clip."""
+    d = jnp.array([0.6, 0.8])
+    q = _quantities(base_vel_world=jnp.array([1.0, 0.5, 0.3]), goal_dir=d)
+    assert float(rewards.goal_progress(q, SETTINGS)) == pytest.approx(0.6 + 0.4)
+    q = _quantities(base_vel_world=jnp.array([-1.0, 0.0, 0.0]), goal_dir=d)
+    assert float(rewards.goal_progress(q, SETTINGS)) == pytest.approx(-0.6)
+    q = _quantities(base_vel_world=jnp.array([1.0, 0.0, 0.0]), goal_dir=jnp.zeros(2))
+    assert float(rewards.goal_progress(q, SETTINGS)) == 0.0
+    # a step that reaches the goal while walking away: the clipped body is 0, the bonus
+    # is not clipped
+    q = _quantities(base_vel_world=jnp.array([-1.0, 0.0, 0.0]), goal_dir=d, reached=True)
+    r, _, terms = rewards.compute(q, SETTINGS, {"goal_progress": 1.0, "goal_reached": 50.0},
+                                  ())
+    assert float(terms["goal_reached"]) == 1.0
+    assert float(r) == pytest.approx(SETTINGS.ctrl_dt * 50.0)
+    assert rewards.default_scales()["goal_progress"] == 0.0  # off unless a config sets it
+    assert rewards.default_scales()["goal_reached"] == 0.0
+
+
+def test_env_logs_goal_progress_towards_its_goal_and_the_reaching_bonus():
+    """In the env: goal_progress is the base's world velocity after the step along the
+    unit vector from its new position to the goal (0 in a joystick episode); the step
+    that ends within goal_radius logs goal_reached = 1."""
+    cfg = nav.default_config()
+    with cfg.unlocked():
+        cfg.reward_scales.goal_progress = 1.0
+        cfg.reward_scales.goal_reached = 50.0
+    env = nav.NavEnv(cfg)
+    assert {"goal_progress", "goal_reached"} <= set(env.reward_scales)
+    reset = jax.jit(jax.vmap(env.reset, in_axes=(None, 0)))
+    step = jax.jit(jax.vmap(env.step, in_axes=(None, 0, 0)))
+    p = nominal_params(env)
+    s = reset(p, jax.random.split(jax.random.PRNGKey(5), 2))
+    xy = s.data.qpos[:, :2]
+    goal = xy + jnp.array([[3.0, 4.0], [0.2, 0.1]])  # env 1 starts within goal_radius
+    s = s.replace(info=s.info.replace(goal=goal, goal_directed=jnp.array([True, True]),
+                                      obstacles=s.info.obstacles.replace(
+                                          active=jnp.zeros_like(s.info.obstacles.active))))
+    a = 0.3 * jax.random.normal(jax.random.PRNGKey(6), (2, 29))
+    t = step(p, s, a)
+    rel = np.asarray(goal - t.data.qpos[:, :2], np.float64)
+    u = rel / np.linalg.norm(rel, axis=1, keepdims=True)
+    want = np.sum(np.asarray(t.data.qvel[:, :2], np.float64) * u, axis=1)
+    np.testing.assert_allclose(np.asarray(t.metrics["reward/goal_progress"]), want, atol=1e-5)
+    assert np.max(np.abs(want)) > 1e-3  # the check is not 0 == 0
+    np.testing.assert_array_equal(np.asarray(t.metrics["reward/goal_reached"]), [0.0, 1.0])
+    assert float(t.done[1]) == 1.0 and float(t.done[0]) == 0.0
+    joy = s.replace(info=s.info.replace(goal_directed=jnp.array([False, False])))
+    t = step(p, joy, a)
+    np.testing.assert_array_equal(np.asarray(t.metrics["reward/goal_progress"]), [0.0, 0.0])
+    np.testing.assert_array_equal(np.asarray(t.metrics["reward/goal_reached"]), [0.0, 0.0])

@@ -563,7 +563,7 @@ class NavEnv:
         truncated = (timeout | reached) & ~terminated
         done = terminated | truncated
 
-        sq = q.quantities.replace(terminated=terminated)
+        sq = q.quantities.replace(terminated=terminated, reached=reached)
         reward, cost, terms = rewards.compute(sq, self._settings, self._scales, self.cost_names)
         reward = jnp.where(finite, reward, 0.0)
         cost = jnp.where(finite, cost, 0.0)
@@ -655,7 +655,9 @@ class NavEnv:
             link_force_xy=link_force[:, :2], foot_contact=contact,
             foot_first_contact=first_contact, feet_air_time=air, foot_vel_xy=foot_pos_vel,
             d_obs=d_obs, eta=eta, rel_vel=rel_vel, d_human=d_human,
-            self_collision=self_coll, terminated=jnp.zeros((), bool))
+            self_collision=self_coll, terminated=jnp.zeros((), bool),
+            goal_dir=_goal_dir(qpos[:2], info.goal, info.goal_directed),
+            reached=jnp.zeros((), bool))
         g_d = rewards.cbf_condition(quantities, self._settings)
         margin = jnp.minimum(jq - self._lower, self._upper - jq) / (self._upper - self._lower)
         privileged = jnp.concatenate([
@@ -677,6 +679,13 @@ class NavEnv:
         if first:
             return obs, new_info, None
         return obs, new_info, _Observed(quantities, collision)
+
+
+def _goal_dir(pos_xy, goal, goal_directed):
+    """World-frame unit vector from ``pos_xy`` to ``goal``; 0 in joystick episodes."""
+    d = goal - pos_xy
+    n = jnp.linalg.norm(d)
+    return jnp.where(goal_directed & (n > 1e-6), d / jnp.maximum(n, 1e-6), 0.0)
 
 
 @struct.dataclass

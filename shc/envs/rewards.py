@@ -28,6 +28,15 @@ Playground's G1 joystick task and the authors' own G1 config): ``orientation``,
 (``ppo_shaping`` only): ``proximity``, ``shaped_joint_limit``,
 ``shaped_self_collision``.
 
+Navigation additions, weight 0 unless a config gives one (``env.reward_scales.<name>``):
+``goal_progress`` (m/s, the base's horizontal velocity towards the goal of a
+goal-directed episode, a dense progress term) and ``goal_reached`` (1 on the step that
+reaches the goal, after the clip). The paper's rewards track the goal rule's velocity
+command only: a robot facing a blocked line gets less ``tracking_lin_vel`` while it walks
+round the obstacle than while it stands, and with ``gamma`` = 0.99 at 50 Hz (a ~2 s
+horizon) the later gain past the obstacle is discounted away; the ``p3o_cbf`` chunks 5-7
+(training/README.md) learned to stop ~1.5 m short of the obstacles.
+
 Also an addition: with ``only_positive`` (default on; legged_gym's
 ``only_positive_rewards``, Playground's ``clip(sum * dt, 0)``) the sum of the terms
 is clipped at 0 before ``termination`` and the shaping terms are added
@@ -113,6 +122,9 @@ class StepQuantities:
     d_human: jax.Array  # [] D_obs to the nearest person (FAR if none)
     self_collision: jax.Array  # [] bool
     terminated: jax.Array  # [] bool
+    # [2] world-frame unit vector from the base to the goal (0 in joystick episodes)
+    goal_dir: jax.Array
+    reached: jax.Array  # [] bool: the goal is reached on this step
 
 
 @dataclasses.dataclass(frozen=True)
@@ -254,6 +266,16 @@ def termination(q, p):
     return q.terminated.astype(jnp.float32)
 
 
+# --- navigation additions (default weight 0) ----------------------------------------
+def goal_progress(q, p):
+    """m/s: the base's horizontal velocity towards the goal (0 in joystick episodes)."""
+    return jnp.dot(q.base_vel_world[:2], q.goal_dir)
+
+
+def goal_reached(q, p):
+    return q.reached.astype(jnp.float32)
+
+
 # --- baseline shaping (ppo_shaping) ---------------------------------------------------
 def proximity(q, p):
     return (q.d_obs < p.d_safe).astype(jnp.float32)
@@ -274,12 +296,13 @@ COMFORT = ("proxemic_comfort", "approach_velocity", "approach_acceleration",
            "tangential_avoidance")
 GAIT = ("orientation", "ang_vel_xy", "base_height", "feet_air_time", "feet_slip", "pose",
         "dof_pos_limits", "stand_still", "termination")
+NAVIGATION = ("goal_progress", "goal_reached")
 SHAPING = ("proximity", "shaped_joint_limit", "shaped_self_collision")
-ALL_TERMS = TASK + AUXILIARY + COMFORT + GAIT + SHAPING
+ALL_TERMS = TASK + AUXILIARY + COMFORT + GAIT + NAVIGATION + SHAPING
 # Added after the ``only_positive`` clip, so they stay penalties (legged_gym adds the
 # termination term after its clip; the shaping baseline's safety penalties must not
 # vanish under it either).
-UNCLIPPED = ("termination",) + SHAPING
+UNCLIPPED = ("termination", "goal_reached") + SHAPING
 
 
 def default_scales() -> dict[str, float]:
@@ -293,6 +316,7 @@ def default_scales() -> dict[str, float]:
         orientation=-2.0, ang_vel_xy=-0.05, base_height=-10.0, feet_air_time=1.0,
         feet_slip=-0.25, pose=-0.5, dof_pos_limits=-1.0, stand_still=-0.5,
         termination=-20.0,
+        goal_progress=0.0, goal_reached=0.0,
         proximity=-10.0, shaped_joint_limit=-1.0, shaped_self_collision=-10.0,
     )
 
