@@ -99,6 +99,8 @@ def _agent(cost_names, **kw) -> ml_collections.ConfigDict:
     a.mirror_coef = 0.0           # symmetry loss weight (an addition; 0: off): the action
                                   # mean of the mirrored observations against the mirrored
                                   # mean (losses.mirror_loss, shc.envs.mirror)
+    a.mirror_stride = 1           # the symmetry loss on every k-th row of envs (1/k of the
+                                  # batch; its GPU cost at 1: BENCHMARKS.md, 2026-12-22)
     a.mask_absent_costs = True    # a cost that is 0 in the whole batch gets zero advantages
                                   # (not its critic's noise normalized to unit variance)
     a.timeout_bootstrap = "final_value"   # final_value | drop (Brax-style)

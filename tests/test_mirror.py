@@ -170,7 +170,7 @@ def test_mirror_loss_by_hand():
 
 # -- the learner's symmetry loss on the toy CMDP ------------------------------------------
 
-def _toy_learner(coef, **env_kw):
+def _toy_learner(coef, agent_kw=None, **env_kw):
     import copy
 
     from configs import g1 as g1_configs
@@ -180,6 +180,7 @@ def _toy_learner(coef, **env_kw):
     cfg = copy.deepcopy(g1_configs.get_config("toy"))
     with cfg.unlocked():
         cfg.agent.mirror_coef = coef
+        cfg.agent.update(agent_kw or {})
         cfg.env.update(env_kw)
     env = ToyEnv(cfg.env)
     return env, learner_lib.make_learner(env, cfg)
@@ -223,6 +224,40 @@ def test_rollout_carries_the_gru_along_the_mirrored_episode():
                   ).max() > 1e-3
     state, m = ts(state)
     assert np.isfinite(float(m["loss/mirror"]))
+
+
+def test_mirror_stride_takes_every_kth_row_of_envs():
+    """mirror_stride = 2: the rollout carries the mirrored GRU for the envs of rows 0, 2,
+    4, ... only (as the full run does for them; the others keep their initial carry), and
+    the loss is the asymmetry over those envs (at learning rate 0, so that every
+    minibatch sees the same parameters: the mean over minibatches is the mean over
+    the envs, each of which is in one minibatch per epoch)."""
+    import jax
+
+    kw = dict(learning_rate=0.0)
+    env, full = _toy_learner(1.0, agent_kw=kw, episode_length=6)
+    _, half = _toy_learner(1.0, agent_kw=dict(kw, mirror_stride=2), episode_length=6)
+    B, M = int(full.cfg.train.num_envs), int(full.cfg.agent.num_minibatches)
+    rows = np.arange(B) // M
+    sub, rest = np.nonzero(rows % 2 == 0)[0], np.nonzero(rows % 2 == 1)[0]
+    out = {}
+    for name, lrn, envs in (("full", full, np.arange(B)), ("half", half, sub)):
+        state = lrn.init(jax.random.PRNGKey(0))
+        traj, ro, _ = lrn.train_step.collect(state, lrn.train_step.env_params)
+        want = _asymmetry(lrn, env, state, jax.tree.map(lambda x: x[:, envs], traj))
+        _, m = lrn.train_step(state)  # (donates state)
+        out[name] = (np.asarray(ro.carry_mirror["gru"]), float(m["loss/mirror"]), want)
+    (c_full, loss_full, want_full), (c_half, loss_half, want_half) = out["full"], out["half"]
+    np.testing.assert_allclose(c_half[sub], c_full[sub], atol=1e-6)
+    np.testing.assert_array_equal(c_half[rest], 0.0)
+    assert np.abs(c_full[rest]).max() > 1e-3
+    assert loss_full == pytest.approx(want_full, rel=1e-4)
+    assert loss_half == pytest.approx(want_half, rel=1e-4)
+    assert abs(loss_half - loss_full) > 1e-3 * loss_full  # a different set of envs
+    with pytest.raises(ValueError, match="mirror_stride=3 must divide the rows"):
+        _toy_learner(1.0, agent_kw=dict(mirror_stride=3))
+    with pytest.raises(ValueError, match="mirror_stride=0 must be a whole number"):
+        _toy_learner(1.0, agent_kw=dict(mirror_stride=0))
 
 
 def test_symmetry_loss_makes_the_policy_mirror_symmetric():

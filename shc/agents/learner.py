@@ -337,6 +337,18 @@ def make_learner(env, cfg, mesh=None) -> Learner:
                              f"mirror (mirror_spec()); {type(env).__name__} has none")
         mspec = env.mirror_spec()
     track_mirror = mspec is not None and networks.has_lidar  # a GRU carry to mirror
+    # agent.mirror_stride = k: the loss (and the mirrored carry) on every k-th row of envs
+    # only, 1/k of the batch (rows: see "Minibatches"; every minibatch holds one env of
+    # every row, so its positions ::k are those rows' envs)
+    mirror_stride = _cfg_get(a, "mirror_stride", 1)
+    if (not isinstance(mirror_stride, (int, np.integer)) or isinstance(mirror_stride, bool)
+            or mirror_stride < 1):
+        raise ValueError(f"agent.mirror_stride={mirror_stride!r} must be a whole number >= 1")
+    mirror_stride = int(mirror_stride)
+    if mspec is not None and (B // M) % (D * mirror_stride):
+        raise ValueError(f"agent.mirror_stride={mirror_stride} must divide the rows of envs "
+                         f"of every device: num_envs / num_minibatches / devices = "
+                         f"{B // M} / {D}")
     lr_schedule = str(_cfg_get(a, "lr_schedule", "constant"))
     if lr_schedule not in LR_SCHEDULES:  # any other string was a constant rate, silently
         raise ValueError(f"agent.lr_schedule={lr_schedule!r}; expected one of {LR_SCHEDULES}")
@@ -431,15 +443,33 @@ def make_learner(env, cfg, mesh=None) -> Learner:
         # the raw observations mirrored, then normalized as the policy sees them
         return norm_lib.normalize(normalizer, mirror_lib.mirror_obs(mspec, obs), obs_clip)
 
+    def mirror_rows(x):
+        """[B, ...] -> [B / k, ...]: the envs of every k-th row (k = mirror_stride)."""
+        if mirror_stride == 1:
+            return x
+        return x.reshape((B // M, M) + x.shape[1:])[::mirror_stride].reshape(
+            (B // mirror_stride,) + x.shape[1:])
+
+    def set_mirror_rows(full, sub):
+        """``full`` [B, ...] with the envs of every k-th row replaced by ``sub``."""
+        if mirror_stride == 1:
+            return sub
+        rows = full.reshape((B // M, M) + full.shape[1:])
+        sub = sub.reshape((B // M // mirror_stride, M) + full.shape[1:])
+        return rows.at[::mirror_stride].set(sub).reshape(full.shape)
+
     # -- rollout ------------------------------------------------------------------
     def rollout(params, normalizer, ro: RolloutState, pool, p_env, key):
         def body(c, k):
             env_state, carry, first, ep_ret, ep_cost, ep_len, carry_m = c
             out, carry_out = policy_out(params, normalizer, env_state.obs, carry, first)
-            if track_mirror:  # the actor's GRU along the mirrored episode (actor only)
-                _, carry_m = networks.apply_step(params, mirrored_obs_n(normalizer,
-                                                                        env_state.obs),
-                                                 carry_m, first, critics=False)
+            if track_mirror:  # the actor's GRU along the mirrored episode (actor only;
+                # the envs of every mirror_stride-th row, the others' entries kept)
+                obs_sub = jax.tree.map(mirror_rows, env_state.obs)
+                _, sub_m = networks.apply_step(params, mirrored_obs_n(normalizer, obs_sub),
+                                               jax.tree.map(mirror_rows, carry_m),
+                                               mirror_rows(first), critics=False)
+                carry_m = jax.tree.map(set_mirror_rows, carry_m, sub_m)
             noise = jax.random.normal(k, out["mean"].shape, out["mean"].dtype)
             action = out["mean"] + jnp.exp(out["log_std"]) * noise
             logp = nets_lib.gaussian_log_prob(out["mean"], out["log_std"], action)
@@ -504,11 +534,14 @@ def make_learner(env, cfg, mesh=None) -> Learner:
         entropy = nets_lib.gaussian_entropy(out["log_std"])
         total = pi_loss + vf_coef * v_loss + cvf_coef * c_loss - ent_coef * entropy
         if mspec is not None:
+            k = mirror_stride  # minibatch positions ::k = the envs of every k-th row
             carry_m = mb["carry0_mirror"] if track_mirror else mb["carry0"]
-            out_m, _ = networks.apply(params, mirrored_obs_n(normalizer, mb["obs"]), carry_m,
-                                      mb["first"], critics=False)
-            sym = losses.mirror_loss(out["mean"], out_m["mean"], mspec.action_perm,
-                                     mspec.action_sign, w)
+            out_m, _ = networks.apply(
+                params, mirrored_obs_n(normalizer, jax.tree.map(lambda x: x[:, ::k],
+                                                                mb["obs"])),
+                jax.tree.map(lambda x: x[::k], carry_m), mb["first"][:, ::k], critics=False)
+            sym = losses.mirror_loss(out["mean"][:, ::k], out_m["mean"], mspec.action_perm,
+                                     mspec.action_sign, w[:, ::k])
             total = total + mirror_coef * sym
             aux["loss/mirror"] = sym
         aux.update({"loss/policy": pi_loss, "loss/value": v_loss, "loss/cost_value": c_loss,
