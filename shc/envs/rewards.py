@@ -301,7 +301,9 @@ SHAPING = ("proximity", "shaped_joint_limit", "shaped_self_collision")
 ALL_TERMS = TASK + AUXILIARY + COMFORT + GAIT + NAVIGATION + SHAPING
 # Added after the ``only_positive`` clip, so they stay penalties (legged_gym adds the
 # termination term after its clip; the shaping baseline's safety penalties must not
-# vanish under it either).
+# vanish under it either) and the goal bonus is not eaten by a negative sum. (With
+# ``agent.timeout_bootstrap = "drop"`` the reaching step, a truncation, has weight 0 in
+# the losses, so ``goal_reached`` then teaches nothing.)
 UNCLIPPED = ("termination", "goal_reached") + SHAPING
 
 
