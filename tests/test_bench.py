@@ -497,3 +497,46 @@ def test_mirror_probe_reflects_layouts_and_classifies():
     assert mirror_probe.classify(0.8, 0.5, 0.3) == "mirrors"
     assert mirror_probe.classify(0.8, -0.5, 0.3) == "same world side"
     assert mirror_probe.classify(0.8, -0.2, 0.3) == "straight"
+
+
+def test_reward_design_scores_a_straight_walk_by_hand_and_freezes_the_stop():
+    """bench.reward_design: walking at the goal rule's velocity on an empty layout earns
+    dt * (2 tracking_lin_vel + 0.5 tracking_ang_vel + 1 tangential_avoidance) per step
+    (the comfort terms are 1 / 0 with nothing near, the progress term is off); stop_at
+    freezes a trajectory from its first step inside the stand-off distance."""
+    import jax
+    import jax.numpy as jnp
+
+    from bench import reward_design as rd
+    from shc import metrics as metrics_lib
+    from shc.envs import rewards
+    from shc.envs import scenarios as scen
+
+    layout = scen.make_layout("suspended", jax.random.PRNGKey(0))
+    layout = layout.replace(
+        obstacles=layout.obstacles.replace(active=jnp.zeros_like(layout.obstacles.active)),
+        start=jnp.array([0.0, 0.0, 0.0]), goal=jnp.array([10.0, 0.0]))
+    n, dt, g = 50, 0.02, 0.99
+    t = jnp.arange(n, dtype=jnp.float32)
+    xy = jnp.stack([0.8 * dt * (t + 1), jnp.zeros(n)], -1)
+    no = jnp.zeros(n, bool)
+    traj = metrics_lib.Trajectory(
+        d_obs=jnp.full(n, 10.0), xy=xy, vel=jnp.tile(jnp.array([0.8, 0.0, 0.0]), (n, 1)),
+        alive=jnp.ones(n, bool), reached=no, collision=no, fall=no, diverged=no,
+        start_xy=jnp.zeros(2))
+    scales = {k: rewards.default_scales()[k] for k in rd.TERMS
+              if rewards.default_scales()[k] != 0.0}
+    ret, cost = rd.score(traj, layout, rewards.RewardSettings(), scales, dt=dt, speed=0.8,
+                         gamma=g, tail_steps=0, axis_z=(0.0, 1.3))
+    per_step = dt * (2.0 + 0.5 + 1.0)
+    assert float(ret) == pytest.approx(per_step * (1 - g ** n) / (1 - g), rel=1e-5)
+    np.testing.assert_array_equal(np.asarray(cost), [0.0, 0.0])
+    # stop_at: D_obs falls through 1.0 at step 20 -> standing at step 19's position after
+    d = jnp.linspace(3.0, 0.1, n)
+    k = int(np.argmax(np.asarray(d) < 1.0))
+    stop = rd.stop_at(traj.replace(d_obs=d, alive=jnp.arange(n) < 40,
+                                   collision=jnp.arange(n) == 39), 1.0)
+    np.testing.assert_allclose(np.asarray(stop.xy[k:]), np.tile(np.asarray(xy[k - 1]),
+                                                                (n - k, 1)))
+    np.testing.assert_array_equal(np.asarray(stop.vel[k:]), 0.0)
+    assert bool(jnp.all(stop.alive)) and not bool(jnp.any(stop.collision))
