@@ -32,7 +32,6 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from shc import scripted
 from shc.envs import commands as cmd_lib
