@@ -67,20 +67,13 @@ def _quantities(xy, vel, acc, o, goal, speed, reached, terminated, axis_z):
     cmd = cmd_lib.goal_command(xy, yaw, goal, speed)
     c, s = jnp.cos(yaw), jnp.sin(yaw)
     v_body = jnp.stack([c * vel[0] + s * vel[1], -s * vel[0] + c * vel[1], 0.0])
-    z3, z29 = jnp.zeros(3), jnp.zeros(29)
     v3 = jnp.concatenate([vel, jnp.zeros(1)])
-    return rewards.StepQuantities(
+    return rewards.standing_quantities(
         base_lin_vel=v_body, base_ang_vel=jnp.array([0.0, 0.0, cmd[2]]), base_vel_world=v3,
-        base_acc_world=jnp.concatenate([acc, jnp.zeros(1)]),
-        gravity=jnp.array([0.0, 0.0, -1.0]), base_height=jnp.asarray(0.75), command=cmd,
-        qpos=z29, qvel=z29, qacc=z29, default_qpos=z29, joint_lower=-jnp.ones(29),
-        joint_upper=jnp.ones(29), torques=z29, action=z29, last_action=z29,
-        last_last_action=z29, link_force_xy=jnp.zeros((1, 2)),
-        foot_contact=jnp.ones(2, bool), foot_first_contact=jnp.zeros(2, bool),
-        feet_air_time=jnp.zeros(2), foot_vel_xy=jnp.zeros((2, 2)), d_obs=d_obs, eta=eta,
-        rel_vel=v3, d_human=d_human, self_collision=jnp.asarray(False),
+        base_acc_world=jnp.concatenate([acc, jnp.zeros(1)]), command=cmd,
+        link_force_xy=jnp.zeros((1, 2)), d_obs=d_obs, eta=eta, rel_vel=v3, d_human=d_human,
         terminated=terminated, goal_dir=d / jnp.maximum(jnp.linalg.norm(d), 1e-6),
-        reached=reached), z3
+        reached=reached)
 
 
 def score(traj, layout, settings, scales, *, dt, speed, gamma, tail_steps, axis_z,
@@ -91,7 +84,7 @@ def score(traj, layout, settings, scales, *, dt, speed, gamma, tail_steps, axis_
     acc = jnp.concatenate([vel[:1] * 0.0, (vel[1:] - vel[:-1]) / dt], 0)
 
     def per_step(xy, v, a, reached, coll):
-        q, _ = _quantities(xy, v, a, o, layout.goal, speed, reached, coll, axis_z)
+        q = _quantities(xy, v, a, o, layout.goal, speed, reached, coll, axis_z)
         r, c, _ = rewards.compute(q, settings, scales, cost_names)
         return r, c
 
@@ -100,7 +93,7 @@ def score(traj, layout, settings, scales, *, dt, speed, gamma, tail_steps, axis_
     n = traj.xy.shape[0]
     last = jnp.maximum(jnp.sum(traj.alive) - 1, 0)
     # the tail: the end state standing still (no reward after a collision)
-    q_end, _ = _quantities(traj.xy[last], jnp.zeros(2), jnp.zeros(2), o, layout.goal, speed,
+    q_end = _quantities(traj.xy[last], jnp.zeros(2), jnp.zeros(2), o, layout.goal, speed,
                            jnp.asarray(False), jnp.asarray(False), axis_z)
     r_stand = rewards.compute(q_end, settings, scales, ())[0]
     ended_by_collision = jnp.any(traj.collision)

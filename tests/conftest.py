@@ -67,21 +67,9 @@ def nominal_params(env):
 
 def step_quantities(**kw):
     """``rewards.StepQuantities`` of a standing robot (29 joints at 0, no obstacle, no
-    command, feet down); ``kw`` overrides fields (bools stay bool, numbers float32)."""
-    from shc.envs import geometry, rewards
-
-    z3, znu = jnp.zeros(3), jnp.zeros(29)
-    base = dict(base_lin_vel=z3, base_ang_vel=z3, base_vel_world=z3, base_acc_world=z3,
-                gravity=jnp.array([0.0, 0.0, -1.0]), base_height=jnp.asarray(0.75),
-                command=z3, qpos=znu, qvel=znu, qacc=znu, default_qpos=znu,
-                joint_lower=-jnp.ones(29), joint_upper=jnp.ones(29), torques=znu,
-                action=znu, last_action=znu, last_last_action=znu,
-                link_force_xy=jnp.zeros((27, 2)), foot_contact=jnp.ones(2, bool),
-                foot_first_contact=jnp.zeros(2, bool), feet_air_time=jnp.zeros(2),
-                foot_vel_xy=jnp.zeros((2, 2)), d_obs=jnp.asarray(geometry.FAR),
-                eta=jnp.array([1.0, 0.0, 0.0]), rel_vel=z3, d_human=jnp.asarray(geometry.FAR),
-                self_collision=jnp.asarray(False), terminated=jnp.asarray(False),
-                goal_dir=jnp.zeros(2), reached=jnp.asarray(False))
+    command, feet down; ``rewards.standing_quantities``); ``kw`` overrides fields (bools
+    stay bool, numbers float32)."""
+    from shc.envs import rewards
 
     def arr(v):
         if isinstance(v, jax.Array):
@@ -89,8 +77,7 @@ def step_quantities(**kw):
         a = jnp.asarray(v)
         return a if a.dtype == jnp.bool_ else a.astype(jnp.float32)
 
-    base.update({k: arr(v) for k, v in kw.items()})
-    return rewards.StepQuantities(**base)
+    return rewards.standing_quantities(**{k: arr(v) for k, v in kw.items()})
 
 
 @pytest.fixture(scope="session")

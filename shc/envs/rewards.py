@@ -127,6 +127,29 @@ class StepQuantities:
     reached: jax.Array  # [] bool: the goal is reached on this step
 
 
+def standing_quantities(nu: int = 29, links: int = 27, **kw) -> StepQuantities:
+    """:class:`StepQuantities` of a robot standing still (``nu`` joints at 0 in a range of
+    +-1, feet down, no command, no obstacle or person within reach, not at a goal);
+    ``kw`` replaces fields. For tests and kinematic checks (``bench.reward_design``)."""
+    from shc.envs import geometry
+
+    z3, znu = jnp.zeros(3), jnp.zeros(nu)
+    base = dict(base_lin_vel=z3, base_ang_vel=z3, base_vel_world=z3, base_acc_world=z3,
+                gravity=jnp.array([0.0, 0.0, -1.0]), base_height=jnp.asarray(0.75),
+                command=z3, qpos=znu, qvel=znu, qacc=znu, default_qpos=znu,
+                joint_lower=-jnp.ones(nu), joint_upper=jnp.ones(nu), torques=znu,
+                action=znu, last_action=znu, last_last_action=znu,
+                link_force_xy=jnp.zeros((links, 2)), foot_contact=jnp.ones(2, bool),
+                foot_first_contact=jnp.zeros(2, bool), feet_air_time=jnp.zeros(2),
+                foot_vel_xy=jnp.zeros((2, 2)), d_obs=jnp.asarray(geometry.FAR),
+                eta=jnp.array([1.0, 0.0, 0.0]), rel_vel=z3,
+                d_human=jnp.asarray(geometry.FAR), self_collision=jnp.asarray(False),
+                terminated=jnp.asarray(False), goal_dir=jnp.zeros(2),
+                reached=jnp.asarray(False))
+    base.update(kw)
+    return StepQuantities(**base)
+
+
 @dataclasses.dataclass(frozen=True)
 class RewardSettings:
     """Static constants of the terms (from ``env.reward`` in the config)."""
