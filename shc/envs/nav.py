@@ -563,7 +563,8 @@ class NavEnv:
         truncated = (timeout | reached) & ~terminated
         done = terminated | truncated
 
-        sq = q.quantities.replace(terminated=terminated, reached=reached)
+        # reached: a success (goal_reached pays no bonus on a collision inside goal_radius)
+        sq = q.quantities.replace(terminated=terminated, reached=reached & ~terminated)
         reward, cost, terms = rewards.compute(sq, self._settings, self._scales, self.cost_names)
         reward = jnp.where(finite, reward, 0.0)
         cost = jnp.where(finite, cost, 0.0)
